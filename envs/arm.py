@@ -1,0 +1,106 @@
+"""The N-DOF planar arm reaching task of Section IV-A.
+
+State: joint angles theta in [-pi/2, pi/2] (``obs``, shape ``(N,)``), all 0 at the start. Links of
+length 1/N m from a base at (0, 0); the end effector is at sum_i (1/N)(cos, sin)(theta_1 + ... +
+theta_i). Reward of a transition: ``-1000 * |p_end - target|^2`` at the new state, target (0.6830, 0).
+Success (the paper's stopping criterion): the reward of the final state of the greedy test rollout
+is above -1, i.e. the end effector within sqrt(1e-3) ~= 3.2 cm of the target.
+
+Actions: each joint moves by +0.0875 rad, -0.0875 rad or holds (then clipped to the joint range).
+
+* ``action_set="product"``: every combination, 3^N actions (the paper's choice at N = 4: 81).
+* ``action_set="single"``: one joint moves per step. The paper counts this as 3 x N actions; the N
+  "hold" actions in that count are one and the same transition and one and the same kernel point
+  (action code 0), so duplicating them would only over-weight holding in the soft-max operator and
+  in exploration. We keep one hold: 2N + 1 distinct actions (21 at N = 10, 41 at N = 20).
+* ``action_set="auto"`` (default): product for N <= 4, single otherwise, as in the paper.
+
+``action_codes`` are the signed increments in units of the step, in {-1, 0, 1}^N.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs.base import Environment, State
+
+
+def arm_action_codes(num_joints: int, action_set: str) -> np.ndarray:
+    """``(num_actions, N)`` action table in {-1, 0, 1}; see the module docstring."""
+    if action_set == "product":
+        return np.array(list(itertools.product((-1.0, 0.0, 1.0), repeat=num_joints)), np.float32)
+    if action_set == "single":
+        codes = [np.zeros(num_joints, np.float32)]
+        for j in range(num_joints):
+            for sign in (-1.0, 1.0):
+                c = np.zeros(num_joints, np.float32)
+                c[j] = sign
+                codes.append(c)
+        return np.stack(codes)
+    raise ValueError(f"action_set must be 'product', 'single' or 'auto', got {action_set!r}")
+
+
+def end_effector(theta: jax.Array) -> jax.Array:
+    """Planar forward kinematics with equal links summing to 1 m, ``(..., N) -> (..., 2)``."""
+    n = theta.shape[-1]
+    cumulative = jnp.cumsum(theta, axis=-1)
+    link = 1.0 / n
+    return jnp.stack(
+        [link * jnp.sum(jnp.cos(cumulative), -1), link * jnp.sum(jnp.sin(cumulative), -1)], -1
+    )
+
+
+class PlanarArm(Environment):
+    """N-DOF planar arm (static structure only; see the module docstring)."""
+
+    def __init__(
+        self,
+        num_joints: int = 4,
+        target=(0.6830, 0.0),
+        step_size: float = 0.0875,
+        action_set: str = "auto",
+        reward_scale: float = 1000.0,
+        success_reward: float = -1.0,
+        joint_limit: float = math.pi / 2,
+    ):
+        if num_joints < 1:
+            raise ValueError(f"num_joints must be >= 1, got {num_joints}")
+        if action_set == "auto":
+            action_set = "product" if num_joints <= 4 else "single"
+        if action_set == "product" and num_joints > 8:
+            raise ValueError(f"action_set='product' with {num_joints} joints gives 3^{num_joints} actions")
+        self.num_joints = num_joints
+        self.action_set = action_set
+        self.target = jnp.asarray(target, jnp.float32)
+        self.step_size = float(step_size)
+        self.reward_scale = float(reward_scale)
+        self.success_reward = float(success_reward)
+        self.joint_limit = float(joint_limit)
+        self.action_codes = jnp.asarray(arm_action_codes(num_joints, action_set))
+        self.observation_size = num_joints
+
+    def reward(self, theta: jax.Array) -> jax.Array:
+        d = end_effector(theta) - self.target
+        return -self.reward_scale * jnp.sum(d * d, axis=-1)
+
+    def _state(self, theta, reward) -> State:
+        dist = jnp.linalg.norm(end_effector(theta) - self.target)
+        return State(obs=theta, reward=reward, pipeline_state=theta, metrics={"distance": dist})
+
+    def reset(self, key: jax.Array) -> State:
+        del key  # the paper starts every rollout at theta = 0
+        theta = jnp.zeros((self.num_joints,), jnp.float32)
+        return self._state(theta, jnp.zeros((), jnp.float32))
+
+    def step(self, state: State, action: jax.Array) -> State:
+        delta = self.step_size * self.action_codes[action]
+        theta = jnp.clip(state.pipeline_state + delta, -self.joint_limit, self.joint_limit)
+        return self._state(theta, self.reward(theta))
+
+    def success(self, state: State) -> jax.Array:
+        return state.reward > self.success_reward

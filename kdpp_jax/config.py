@@ -1,0 +1,210 @@
+"""Typed, validated run configuration: TOML files plus ``--set section.key=value`` overrides.
+
+A config has three sections:
+
+* ``[env]``: ``name`` (``"arm"`` or ``"hand"``), ``module`` (the Python module whose
+  ``make(name, **kwargs)`` builds it, default ``"envs"``), and every other key is a keyword of that
+  environment's constructor, checked against its signature.
+* ``[kdpp]``: the fields of :class:`kdpp_jax.learner.LearnerConfig`.
+* ``[run]``: :class:`RunConfig` (seeds, numerics).
+
+Every mistake raises :class:`ConfigError` with one line that names the key; the command line turns it
+into exit code 2 without a traceback.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import importlib
+import inspect
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from kdpp_jax.learner import LearnerConfig
+
+
+class ConfigError(ValueError):
+    """A problem with a config file or an override, described in one line."""
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    seed: int = 0
+    seeds: int = 1
+    #: matmul precision of kernel and preference products: "highest" (true float32), "high", "default"
+    precision: str = "highest"
+    #: run the whole learner in float64 (default; see README "Numerics": in float32 the whitened
+    #: solve and the ALD test lose the accuracy the DPP recursion needs on CPU)
+    x64: bool = True
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    env: dict
+    kdpp: LearnerConfig
+    run: RunConfig
+
+    @property
+    def env_name(self) -> str:
+        return self.env["name"]
+
+    @property
+    def env_kwargs(self) -> dict:
+        return {k: v for k, v in self.env.items() if k not in ("name", "module")}
+
+    def to_dict(self) -> dict:
+        return {"env": dict(self.env), "kdpp": dataclasses.asdict(self.kdpp),
+                "run": dataclasses.asdict(self.run)}
+
+
+SECTIONS = ("env", "kdpp", "run")
+
+
+def _suggest(name: str, options) -> str:
+    close = difflib.get_close_matches(name, list(options), n=1, cutoff=0.5)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def _type_name(value) -> str:
+    return {bool: "a boolean", int: "an integer", float: "a number", str: "a string",
+            list: "a list", tuple: "a list"}.get(type(value), type(value).__name__)
+
+
+def _coerce(key: str, value, default):
+    """Checks ``value`` against the type of ``default``; ints are accepted where floats are."""
+    if isinstance(default, bool):
+        ok = isinstance(value, bool)
+    elif isinstance(default, int):
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif isinstance(default, float):
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        value = float(value) if ok else value
+    elif isinstance(default, (list, tuple)):
+        ok = isinstance(value, (list, tuple))
+        value = tuple(value) if ok else value
+    elif isinstance(default, str):
+        ok = isinstance(value, str)
+    else:
+        ok = True
+    if not ok:
+        raise ConfigError(f"{key} must be {_type_name(default)}, got {value!r}")
+    return value
+
+
+def _dataclass_from(section: str, cls, table: dict):
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for k, v in table.items():
+        if k not in fields:
+            raise ConfigError(f"unknown key {section}.{k}{_suggest(k, fields)}")
+        kwargs[k] = _coerce(f"{section}.{k}", v, fields[k].default)
+    return cls(**kwargs)
+
+
+def _check_range(cfg: Config) -> None:
+    k, r = cfg.kdpp, cfg.run
+
+    def need(cond, key, msg):
+        if not cond:
+            raise ConfigError(f"{key} {msg}, got {getattr(k if key.startswith('kdpp') else r, key.split('.')[1])!r}")
+
+    need(0.0 < k.gamma < 1.0, "kdpp.gamma", "must lie in (0, 1)")
+    need(k.eta > 0.0, "kdpp.eta", "must be > 0")
+    need(k.sigma > 0.0, "kdpp.sigma", "must be > 0")
+    need(0.0 < k.tol < 1.0, "kdpp.tol", "must lie in (0, 1) (the kernel has k(x, x) = 1)")
+    need(k.eta_explore >= 0.0, "kdpp.eta_explore", "must be >= 0")
+    need(k.state_length_scale > 0.0, "kdpp.state_length_scale", "must be > 0")
+    need(k.action_length_scale > 0.0, "kdpp.action_length_scale", "must be > 0")
+    need(k.num_trajectories >= 1, "kdpp.num_trajectories", "must be >= 1")
+    need(k.steps_per_trajectory >= 1, "kdpp.steps_per_trajectory", "must be >= 1")
+    need(k.test_steps >= 1, "kdpp.test_steps", "must be >= 1")
+    need(k.max_iterations >= 1, "kdpp.max_iterations", "must be >= 1")
+    need(k.sweeps >= 1, "kdpp.sweeps", "must be >= 1")
+    need(k.chunk_size >= 1, "kdpp.chunk_size", "must be >= 1")
+    need(0.0 < k.jitter < k.tol, "kdpp.jitter", f"must lie in (0, tol = {k.tol})")
+    if k.dictionary_capacity < k.samples_per_iteration:
+        raise ConfigError(
+            f"kdpp.dictionary_capacity must be at least the {k.samples_per_iteration} samples one "
+            f"iteration can add (num_trajectories x steps_per_trajectory), got {k.dictionary_capacity}")
+    need(r.seeds >= 1, "run.seeds", "must be >= 1")
+    need(r.seed >= 0, "run.seed", "must be >= 0")
+    need(r.precision in ("highest", "high", "default"), "run.precision",
+         "must be 'highest', 'high' or 'default'")
+
+
+def _check_env(env: dict) -> dict:
+    if "name" not in env:
+        raise ConfigError("env.name is missing (e.g. name = \"arm\")")
+    if not isinstance(env["name"], str):
+        raise ConfigError(f"env.name must be a string, got {env['name']!r}")
+    module_name = env.get("module", "envs")
+    if not isinstance(module_name, str):
+        raise ConfigError(f"env.module must be a string, got {module_name!r}")
+    try:
+        module = importlib.import_module(module_name)
+        cls = module.environment_class(env["name"])
+    except ImportError as e:
+        raise ConfigError(f"env.module {module_name!r} cannot be imported: {e}") from None
+    except (ValueError, KeyError) as e:
+        raise ConfigError(f"env.name: {e}") from None
+    params = inspect.signature(cls.__init__).parameters
+    out = {"name": env["name"], "module": module_name}
+    for key, value in env.items():
+        if key in ("name", "module"):
+            continue
+        if key not in params or key == "self":
+            valid = [p for p in params if p != "self"]
+            raise ConfigError(f"unknown key env.{key} for env {env['name']!r}{_suggest(key, valid)}")
+        default = params[key].default
+        out[key] = _coerce(f"env.{key}", value, default) if default is not inspect._empty else value
+    return out
+
+
+def parse_override(text: str) -> tuple[str, str, Any]:
+    """``"section.key=value"`` -> (section, key, value); the value is read as a TOML literal,
+    and as a bare string when it is not one."""
+    if "=" not in text or "." not in text.split("=", 1)[0]:
+        raise ConfigError(f"--set expects section.key=value, got {text!r}")
+    lhs, raw = text.split("=", 1)
+    section, key = lhs.strip().split(".", 1)
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return section, key, value
+
+
+def config_from_dict(data: dict) -> Config:
+    for section in data:
+        if section not in SECTIONS:
+            raise ConfigError(f"unknown section [{section}]{_suggest(section, SECTIONS)}")
+        if not isinstance(data[section], dict):
+            raise ConfigError(f"[{section}] must be a table of keys")
+    cfg = Config(
+        env=_check_env(dict(data.get("env", {}))),
+        kdpp=_dataclass_from("kdpp", LearnerConfig, data.get("kdpp", {})),
+        run=_dataclass_from("run", RunConfig, data.get("run", {})),
+    )
+    _check_range(cfg)
+    return cfg
+
+
+def load_config(path: str | Path, overrides=()) -> Config:
+    """Reads a TOML config, applies ``section.key=value`` overrides, validates."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file {str(path)!r} not found")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: malformed TOML: {e}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a text file") from None
+    for text in overrides:
+        section, key, value = parse_override(text)
+        if section not in SECTIONS:
+            raise ConfigError(f"unknown section [{section}] in --set {text!r}{_suggest(section, SECTIONS)}")
+        data.setdefault(section, {})[key] = value
+    return config_from_dict(data)

@@ -1,0 +1,269 @@
+"""Kernel Dynamic Policy Programming, Algorithm 1, as one jitted iteration.
+
+``make_learner(env, config)`` returns a :class:`Learner` whose ``iteration(state, key)`` does one
+pass of Algorithm 1 for iteration t = ``state.iteration``:
+
+1. lines 3-6: I rollouts of J steps with the uniform policy at t = 0, else the soft-max policy of
+   Eq. 20 with temperature ``eta_explore`` on the current preferences Psi_t;
+2. lines 7-15: the new samples are offered to the ALD dictionary in order (new entries get
+   alpha = 0, so Psi_t is unchanged by growth);
+3. lines 16-20: DPP targets (Eq. 9) for every stored sample of every iteration l = 0..t, then the
+   sparse solve for alpha_{t+1} (:mod:`kdpp_jax.regression`); repeated ``sweeps`` times
+   (the paper: 1);
+4. a greedy test rollout with Psi_{t+1}, judged by the environment's ``success``.
+
+All shapes are static (padded dictionary, padded sample store), so the function compiles once. A
+non-finite target or a failed solve leaves the previous alpha in place and is flagged in the metrics.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from kdpp_jax.dictionary import Dictionary, empty_dictionary, grow_dictionary
+from kdpp_jax.dpp import dpp_target
+from kdpp_jax.kernels import HIGHEST, KernelParams, action_gram, state_gram
+from kdpp_jax.preferences import action_weights, preferences_from_weights
+from kdpp_jax.regression import (
+    NormalEquations,
+    add_normal_equations,
+    normal_equations,
+    relative_fit_residual,
+    solve_dual_weights,
+    zero_normal_equations,
+)
+from kdpp_jax.rollout import Transitions, greedy_policy, rollout, softmax_policy
+from kdpp_jax.samples import SampleStore, append_samples, empty_store
+
+
+class Hyperparameters(NamedTuple):
+    """The real-valued hyperparameters, carried in :class:`LearnerState` as arrays so that runs
+    with different values can be vmapped together (one compile for a whole sweep)."""
+
+    gamma: jax.Array
+    eta: jax.Array
+    sigma: jax.Array
+    tol: jax.Array
+    eta_explore: jax.Array
+    state_length_scale: jax.Array
+    action_length_scale: jax.Array
+    jitter: jax.Array
+
+    @property
+    def kernel(self) -> KernelParams:
+        return KernelParams(self.state_length_scale, self.action_length_scale)
+
+
+HYPERPARAMETERS = Hyperparameters._fields
+
+
+@dataclasses.dataclass(frozen=True)
+class LearnerConfig:
+    """Settings of Algorithm 1. Sizes (capacity, I, J, T, ...) are static; the fields named in
+    :data:`HYPERPARAMETERS` only give the defaults of ``LearnerState.hyper``."""
+
+    gamma: float = 0.95
+    eta: float = 1e-4
+    sigma: float = 0.01
+    tol: float = 1e-4
+    eta_explore: float = 0.1
+    state_length_scale: float = 2.5
+    action_length_scale: float = 4.0
+    dictionary_capacity: int = 2048
+    num_trajectories: int = 20
+    steps_per_trajectory: int = 50
+    test_steps: int = 50
+    max_iterations: int = 30
+    sweeps: int = 1
+    chunk_size: int = 2048
+    jitter: float = 1e-6
+
+    @property
+    def samples_per_iteration(self) -> int:
+        return self.num_trajectories * self.steps_per_trajectory
+
+    @property
+    def store_capacity(self) -> int:
+        """T * I * J rounded up to whole chunks."""
+        n = self.max_iterations * self.samples_per_iteration
+        return -(-n // self.chunk_size) * self.chunk_size
+
+    def hyperparameters(self, dtype=jnp.float32, **overrides) -> Hyperparameters:
+        values = {f: getattr(self, f) for f in HYPERPARAMETERS} | overrides
+        return Hyperparameters(**{f: jnp.asarray(v, dtype) for f, v in values.items()})
+
+
+class LearnerState(NamedTuple):
+    dictionary: Dictionary
+    alpha: jax.Array  # (C,) dual weights of Psi_t, 0 on padding
+    samples: SampleStore
+    iteration: jax.Array  # () int32, t of the next iteration
+    rejected_full: jax.Array  # () int32, novel samples refused by a full dictionary, cumulative
+    dropped_samples: jax.Array  # () int32, transitions refused by a full sample store, cumulative
+    hyper: Hyperparameters
+
+
+def dpp_normal_equations(
+    d: Dictionary,
+    alpha,
+    store: SampleStore,
+    action_codes,
+    params: KernelParams,
+    gamma,
+    eta,
+    chunk_size: int,
+    precision=HIGHEST,
+):
+    """Lines 16-19 and the normal equations of line 20, streamed over chunks of the store.
+
+    Only chunks that hold samples are visited (a while loop over ``ceil(count / chunk)`` chunks).
+    Returns the whitened normal equations, whether every target was finite, and the sum of the
+    squared targets (a diagnostic of the preferences' scale).
+    """
+    w = action_weights(d, alpha, action_codes, params, precision)  # (A, C)
+    ka = jnp.where(d.mask[None, :], action_gram(action_codes, d.actions, params, precision), 0.0)
+    num_chunks = (store.count + chunk_size - 1) // chunk_size
+
+    def chunk(i):
+        def sl(x):
+            return jax.lax.dynamic_slice_in_dim(x, i * chunk_size, chunk_size, axis=0)
+
+        obs, act, rew, nxt = sl(store.obs), sl(store.action), sl(store.reward), sl(store.next_obs)
+        valid = i * chunk_size + jnp.arange(chunk_size) < store.count
+        ks = state_gram(obs, d.states, params, precision)  # (c, C)
+        psi_s = jnp.matmul(ks, w.weights.T, precision=precision)  # (c, A)
+        psi_next = preferences_from_weights(nxt, d, w, params, precision)  # (c, A)
+        psi_sa = jnp.take_along_axis(psi_s, act[:, None], axis=1)[:, 0]
+        y = jnp.where(valid, dpp_target(psi_sa, psi_s, psi_next, rew, gamma, eta), 0.0)
+        knm = jnp.where(valid[:, None], ks * ka[act], 0.0)  # (c, C) k([s_n, a_n], x~_m)
+        return normal_equations(d.chol, knm, y, precision), jnp.all(jnp.isfinite(y)), y @ y
+
+    def body(carry):
+        i, eqs, finite, sq = carry
+        eqs_i, finite_i, sq_i = chunk(i)
+        return i + 1, add_normal_equations(eqs, eqs_i), finite & finite_i, sq + sq_i
+
+    zero = jnp.zeros((), alpha.dtype)
+    init = (jnp.zeros((), jnp.int32), zero_normal_equations(d.capacity, alpha.dtype),
+            jnp.array(True), zero)
+    _, eqs, finite, sq = jax.lax.while_loop(lambda c: c[0] < num_chunks, body, init)
+    return eqs, finite, sq
+
+
+class Learner:
+    """KDPP on one environment. Holds static structure only; all state is in :class:`LearnerState`."""
+
+    def __init__(self, env: Any, config: LearnerConfig, precision=HIGHEST, dtype=jnp.float32):
+        self.env = env
+        self.config = config
+        self.precision = precision
+        self.dtype = jnp.dtype(dtype)
+        self.action_codes = jnp.asarray(env.action_codes, self.dtype)
+        self.state_dim = int(env.observation_size)
+        #: incremented each time ``iteration`` is traced (a retracing guard for tests)
+        self.trace_count = 0
+
+    def init(self, **hyper_overrides) -> LearnerState:
+        """The state before iteration 0; keyword arguments override hyperparameters."""
+        c = self.config
+        return LearnerState(
+            dictionary=empty_dictionary(
+                c.dictionary_capacity, self.state_dim, self.action_codes.shape[1], self.dtype),
+            alpha=jnp.zeros((c.dictionary_capacity,), self.dtype),
+            samples=empty_store(c.store_capacity, self.state_dim, self.dtype),
+            iteration=jnp.zeros((), jnp.int32),
+            rejected_full=jnp.zeros((), jnp.int32),
+            dropped_samples=jnp.zeros((), jnp.int32),
+            hyper=c.hyperparameters(self.dtype, **hyper_overrides),
+        )
+
+    def preferences_fn(self, d: Dictionary, alpha, params: KernelParams):
+        """A function ``states (N, ds) -> Psi (N, |A|)`` for fixed (dictionary, alpha)."""
+        w = action_weights(d, alpha, self.action_codes, params, self.precision)
+        return lambda s: preferences_from_weights(s, d, w, params, self.precision)
+
+    def test_rollout(self, d: Dictionary, alpha, params: KernelParams):
+        """Greedy test rollout from the env's reset.
+
+        Returns ``(transitions, per-step metrics, final env state)`` of the one trajectory."""
+        policy = greedy_policy(self.preferences_fn(d, alpha, params))
+        key = jax.random.PRNGKey(0)  # the greedy policy and the paper's resets are deterministic
+        out = rollout(self.env, policy, key, 1, self.config.test_steps)
+        return jax.tree_util.tree_map(lambda x: x[0], out)
+
+    def iteration(self, state: LearnerState, key: jax.Array):
+        """One iteration of Algorithm 1; returns ``(new_state, metrics)`` (scalars)."""
+        self.trace_count += 1
+        c, h, prec = self.config, state.hyper, self.precision
+        params = h.kernel
+        d, alpha = state.dictionary, state.alpha
+
+        # Lines 3-6: uniform at t = 0 (Psi_0 = 0 would give it too; explicit for clarity).
+        eta_b = jnp.where(state.iteration == 0, 0.0, h.eta_explore)
+        policy = softmax_policy(self.preferences_fn(d, alpha, params), eta_b)
+        tr, _, _ = rollout(self.env, policy, key, c.num_trajectories, c.steps_per_trajectory)
+        flat = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), tr)
+        flat = Transitions(flat.obs.astype(self.dtype), flat.action, flat.reward.astype(self.dtype),
+                           flat.next_obs.astype(self.dtype))
+
+        # Lines 7-15: grow the dictionary in sample order.
+        d, growth = grow_dictionary(
+            d, flat.obs, self.action_codes[flat.action], jnp.ones(flat.action.shape, bool),
+            params, h.tol, h.jitter, prec,
+        )
+        samples, dropped = append_samples(state.samples, flat)
+
+        # Lines 16-20, ``sweeps`` times.
+        def sweep(_, carry):
+            alpha, finite, ok, _, _, _ = carry
+            eqs, finite_i, sq = dpp_normal_equations(
+                d, alpha, samples, self.action_codes, params, h.gamma, h.eta, c.chunk_size, prec)
+            new_alpha, info = solve_dual_weights(d.chol, eqs, h.sigma)
+            good = finite_i & info.ok & jnp.all(jnp.isfinite(new_alpha))
+            residual = relative_fit_residual(d.chol, eqs, new_alpha, sq)
+            return (jnp.where(good, new_alpha, alpha), finite & finite_i, ok & good, sq, residual,
+                    info.jitter)
+
+        zero = jnp.zeros((), self.dtype)
+        alpha, targets_finite, solve_ok, target_sq, fit_residual, solve_jitter = jax.lax.fori_loop(
+            0, c.sweeps, sweep, (alpha, jnp.array(True), jnp.array(True), zero, zero, zero))
+
+        test, _, final = self.test_rollout(d, alpha, params)
+        rewards = test.reward
+        new_state = LearnerState(
+            dictionary=d,
+            alpha=alpha,
+            samples=samples,
+            iteration=state.iteration + 1,
+            rejected_full=state.rejected_full + growth.rejected_full,
+            dropped_samples=state.dropped_samples + dropped,
+            hyper=h,
+        )
+        metrics = {
+            "iteration": state.iteration,
+            "test_return": jnp.sum(rewards),
+            "final_reward": rewards[-1],
+            "success": self.env.success(final),
+            "dictionary_size": d.count,
+            "dictionary_added": growth.added,
+            "dictionary_full": d.count >= d.capacity,
+            "dictionary_rejected_full": new_state.rejected_full,
+            "samples": samples.count,
+            "samples_dropped": new_state.dropped_samples,
+            "targets_finite": targets_finite,
+            "solve_ok": solve_ok,
+            "explore_return": jnp.mean(jnp.sum(tr.reward, axis=1)),
+            "target_rms": jnp.sqrt(target_sq / samples.count),
+            "fit_residual": fit_residual,  # |K alpha - O Psi| / |O Psi| on the stored samples
+            "solve_jitter": solve_jitter,
+        }
+        metrics.update({f"test_{k}": v for k, v in final.metrics.items()})
+        return new_state, metrics
+
+
+def make_learner(env: Any, config: LearnerConfig, precision=HIGHEST, dtype=jnp.float32) -> Learner:
+    return Learner(env, config, precision, dtype)

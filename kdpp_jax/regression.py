@@ -1,0 +1,118 @@
+"""The regression step of Algorithm 1 (line 20): a sparse kernel ridge solve for the dual weights.
+
+Line 20 writes ``alpha = [K_MM + sigma^2 I]^-1 O Psi``, but O Psi holds one target per stored sample
+(N of them) while K_MM is M x M, so the dimensions do not agree. We use the subset-of-regressors
+(SoR, Nystrom) form that Eqs. 15-18 set up: with K ~= K_NM K_MM^-1 K_MN, kernel ridge regression on
+all N samples restricted to functions spanned by the dictionary,
+
+    min_alpha |K_NM alpha - O Psi|^2 + sigma^2 alpha^T K_MM alpha,
+
+has the solution ``alpha = (K_MN K_NM + sigma^2 K_MM)^-1 K_MN O Psi``. It uses every stored sample
+(as the paper's sample reuse requires) and costs O(N M^2), not O(N^3).
+
+Numerically we never form that matrix. With the dictionary's Cholesky factor ``K_MM = L L^T`` and
+``P = L^-1 K_MN`` (M x N), substituting ``alpha = L^-T beta`` gives the whitened system
+
+    (P P^T + sigma^2 I) beta = P y,
+
+whose eigenvalues are bounded below by sigma^2; it is factored by Cholesky (with jitter escalation
+if the factorisation fails in low precision) and ``alpha`` recovered by one triangular solve. The
+normal equations accumulate over chunks of samples, so memory is O(chunk x M + M^2).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax.scipy.linalg import cho_solve, solve_triangular
+
+from kdpp_jax.kernels import HIGHEST
+
+
+class NormalEquations(NamedTuple):
+    gram: jax.Array  # (C, C) P P^T
+    rhs: jax.Array  # (C,) P y
+
+
+class SolveInfo(NamedTuple):
+    jitter: jax.Array  # () extra diagonal added to make the factorisation succeed
+    ok: jax.Array  # () bool: factorisation finite
+
+
+def zero_normal_equations(capacity: int, dtype=jnp.float32) -> NormalEquations:
+    return NormalEquations(jnp.zeros((capacity, capacity), dtype), jnp.zeros((capacity,), dtype))
+
+
+def normal_equations(chol, knm, y, precision=HIGHEST) -> NormalEquations:
+    """Whitened normal equations of one chunk of samples.
+
+    Args:
+      chol: ``(C, C)`` lower Cholesky factor of the dictionary's K_MM (identity on padding).
+      knm: ``(n, C)`` kernel between samples and dictionary, zero in padded rows and columns.
+      y: ``(n,)`` targets, zero in padded rows.
+    Returns:
+      ``P P^T`` and ``P y`` with ``P = L^-1 K_MN``.
+    """
+    p = solve_triangular(chol, knm.T, lower=True)  # (C, n)
+    return NormalEquations(jnp.matmul(p, p.T, precision=precision), jnp.matmul(p, y, precision=precision))
+
+
+def add_normal_equations(a: NormalEquations, b: NormalEquations) -> NormalEquations:
+    return NormalEquations(a.gram + b.gram, a.rhs + b.rhs)
+
+
+def cholesky_with_jitter(matrix, max_tries: int = 8):
+    """Cholesky factor of an SPD matrix, adding diagonal jitter (1e-7, 1e-6, ... x mean diagonal)
+    until the factor is finite. Returns ``(L, SolveInfo)``; ``ok`` is false if every try failed."""
+    n = matrix.shape[0]
+    eye = jnp.eye(n, dtype=matrix.dtype)
+    scale = jnp.mean(jnp.diag(matrix))
+
+    def attempt(jitter):
+        chol = jnp.linalg.cholesky(matrix + jitter * eye)
+        return chol, jnp.all(jnp.isfinite(chol))
+
+    chol0, ok0 = attempt(jnp.zeros((), matrix.dtype))
+
+    def cond(carry):
+        tries, _, _, ok = carry
+        return (~ok) & (tries < max_tries)
+
+    def body(carry):
+        tries, _, _, _ = carry
+        jitter = scale * 10.0 ** (tries.astype(matrix.dtype) - 7.0)
+        chol, ok = attempt(jitter)
+        return tries + 1, jitter, chol, ok
+
+    _, jitter, chol, ok = jax.lax.while_loop(
+        cond, body, (jnp.zeros((), jnp.int32), jnp.zeros((), matrix.dtype), chol0, ok0)
+    )
+    return chol, SolveInfo(jitter, ok)
+
+
+def solve_dual_weights(chol, eqs: NormalEquations, sigma) -> tuple[jax.Array, SolveInfo]:
+    """Dual weights ``alpha = (K_MN K_NM + sigma^2 K_MM)^-1 K_MN y`` from whitened normal equations.
+
+    Padded dictionary slots get ``alpha = 0`` (their rows of ``P`` are zero).
+    """
+    c = eqs.gram.shape[0]
+    system = eqs.gram + jnp.square(sigma) * jnp.eye(c, dtype=eqs.gram.dtype)
+    factor, info = cholesky_with_jitter(system)
+    beta = cho_solve((factor, True), eqs.rhs)
+    alpha = solve_triangular(chol.T, beta, lower=False)
+    return alpha, info
+
+
+def relative_fit_residual(chol, eqs: NormalEquations, alpha, target_sq) -> jax.Array:
+    """``|K_NM alpha - y| / |y|`` from the normal equations alone (no second pass over samples):
+    with ``beta = L^T alpha``, ``|K_NM alpha - y|^2 = beta^T P P^T beta - 2 beta^T P y + y^T y``."""
+    beta = chol.T @ alpha
+    sq = beta @ (eqs.gram @ beta) - 2.0 * beta @ eqs.rhs + target_sq
+    return jnp.sqrt(jnp.maximum(sq, 0.0) / jnp.maximum(target_sq, jnp.finfo(alpha.dtype).tiny))
+
+
+def subset_of_regressors_solve(chol, knm, y, sigma, precision=HIGHEST):
+    """One-shot SoR solve (all samples in one chunk); see the module docstring."""
+    return solve_dual_weights(chol, normal_equations(chol, knm, y, precision), sigma)

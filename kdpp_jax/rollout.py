@@ -1,0 +1,69 @@
+"""Batched rollouts: ``vmap`` over trajectories, ``lax.scan`` over time.
+
+The learner talks to an environment only through the protocol of ``reset(key) -> State``,
+``step(state, action) -> State``, ``action_codes`` and ``success(state)``, where a State carries
+``obs``, ``reward`` (of the transition into it) and ``metrics``.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+
+class Transitions(NamedTuple):
+    obs: jax.Array  # (..., ds) s
+    action: jax.Array  # (...,) int32 a
+    reward: jax.Array  # (...,) r
+    next_obs: jax.Array  # (..., ds) s'
+
+
+Policy = Callable[[jax.Array, jax.Array], jax.Array]  # (key, obs (ds,)) -> action int32
+
+
+def rollout(env: Any, policy: Policy, key: jax.Array, num_trajectories: int, num_steps: int):
+    """Runs ``num_trajectories`` trajectories of ``num_steps`` steps.
+
+    Returns:
+      ``(transitions, metrics, final_state)``: ``Transitions`` with leading shape
+      ``(num_trajectories, num_steps)``, the per-step env metrics of the states reached (a dict of
+      ``(num_trajectories, num_steps)`` arrays) and the final env states (leading axis
+      ``num_trajectories``).
+    """
+
+    def one_trajectory(key):
+        reset_key, policy_key = jax.random.split(key)
+
+        def step(state, k):
+            action = policy(k, state.obs).astype(jnp.int32)
+            nxt = env.step(state, action)
+            return nxt, (Transitions(state.obs, action, nxt.reward, nxt.obs), nxt.metrics)
+
+        final, (transitions, metrics) = jax.lax.scan(
+            step, env.reset(reset_key), jax.random.split(policy_key, num_steps))
+        return transitions, metrics, final
+
+    return jax.vmap(one_trajectory)(jax.random.split(key, num_trajectories))
+
+
+def softmax_policy(preferences_fn: Callable, eta) -> Policy:
+    """Soft-max exploration policy of Eq. 20: P(a|s) proportional to exp(eta * Psi(s, a)).
+
+    ``eta = 0`` gives the uniform random policy (Algorithm 1 line 4)."""
+
+    def policy(key, obs):
+        return jax.random.categorical(key, eta * preferences_fn(obs[None])[0])
+
+    return policy
+
+
+def greedy_policy(preferences_fn: Callable) -> Policy:
+    """The greedy policy argmax_a Psi(s, a) used by the test rollout."""
+
+    def policy(key, obs):
+        del key
+        return jnp.argmax(preferences_fn(obs[None])[0])
+
+    return policy

@@ -1,0 +1,78 @@
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs.arm import PlanarArm, arm_action_codes, end_effector
+from kdpp_jax.rollout import rollout
+
+
+def test_kinematics_by_hand():
+    np.testing.assert_allclose(end_effector(jnp.zeros(4)), [1.0, 0.0], atol=1e-7)
+    np.testing.assert_allclose(end_effector(jnp.array([math.pi / 2, 0.0])), [0.0, 1.0], atol=1e-7)
+    # two links of 0.5: up, then back to horizontal
+    np.testing.assert_allclose(end_effector(jnp.array([math.pi / 2, -math.pi / 2])), [0.5, 0.5],
+                               atol=1e-7)
+    # three links of 1/3 with a 60 degree bend at each joint
+    th = jnp.full(3, math.pi / 3)
+    want = np.sum([[np.cos(k * math.pi / 3), np.sin(k * math.pi / 3)] for k in (1, 2, 3)], 0) / 3
+    np.testing.assert_allclose(end_effector(th), want, atol=1e-6)
+
+
+def test_reward_and_start_state(maybe_jit):
+    env = PlanarArm(4)
+    s = maybe_jit(env.reset)(jax.random.PRNGKey(0))
+    np.testing.assert_array_equal(s.obs, np.zeros(4))
+    # paper: R = -1000 * |p - (0.6830, 0)|^2; at theta = 0 the tip is at (1, 0)
+    s1 = maybe_jit(env.step)(s, jnp.int32(40))  # action 40 of 81 holds every joint
+    np.testing.assert_allclose(s1.reward, -1000 * (1 - 0.683) ** 2, rtol=1e-5)
+    assert not bool(env.success(s1))
+
+
+def test_action_tables():
+    p = arm_action_codes(4, "product")
+    assert p.shape == (81, 4) and len({tuple(r) for r in p}) == 81
+    single = arm_action_codes(10, "single")
+    assert single.shape == (21, 10) and len({tuple(r) for r in single}) == 21
+    assert np.all(np.abs(single).sum(1) <= 1)
+    assert PlanarArm(4).action_codes.shape == (81, 4)
+    assert PlanarArm(10).action_codes.shape == (21, 10)
+    with pytest.raises(ValueError):
+        PlanarArm(4, action_set="bogus")
+    with pytest.raises(ValueError):
+        PlanarArm(0)
+
+
+def test_step_moves_and_clips():
+    env = PlanarArm(2, action_set="single")  # codes: hold, j0-, j0+, j1-, j1+
+    s = env.reset(jax.random.PRNGKey(0))
+    s = env.step(s, jnp.int32(2))
+    np.testing.assert_allclose(s.obs, [0.0875, 0.0], atol=1e-7)
+    for _ in range(30):
+        s = env.step(s, jnp.int32(2))
+    np.testing.assert_allclose(s.obs, [math.pi / 2, 0.0], atol=1e-6)
+
+
+def test_success_near_target():
+    env = PlanarArm(3)
+    # three links of 1/3 at cumulative angles (t, 0, -t): tip at ((1 + 2 cos t) / 3, 0)
+    t = math.acos((3 * 0.683 - 1) / 2)
+    s = env.reset(jax.random.PRNGKey(0))._replace(pipeline_state=jnp.array([t, -t, -t]))
+    s = env.step(s, jnp.int32(13))  # action 13 of 27 holds every joint
+    assert float(s.reward) > -1e-6 and bool(env.success(s))
+
+
+def test_vmapped_rollout_shapes(maybe_jit):
+    env = PlanarArm(3)
+
+    def policy(key, obs):
+        return jax.random.randint(key, (), 0, env.num_actions)
+
+    run = maybe_jit(lambda k: rollout(env, policy, k, 5, 7))
+    tr, metrics, final = run(jax.random.PRNGKey(1))
+    assert tr.obs.shape == (5, 7, 3) and tr.action.shape == (5, 7) and tr.reward.shape == (5, 7)
+    assert metrics["distance"].shape == (5, 7) and final.obs.shape == (5, 3)
+    np.testing.assert_allclose(tr.next_obs[:, :-1], tr.obs[:, 1:])
+    assert bool(jnp.all(jnp.abs(tr.obs) <= math.pi / 2 + 1e-6))

@@ -1,0 +1,116 @@
+"""Config validation and the command line: every bad input gives one clear line and exit code 2."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from kdpp_jax.config import ConfigError, load_config, parse_override
+from kdpp_jax.train import main
+
+ROOT = Path(__file__).resolve().parents[1]
+
+TINY = """
+[env]
+name = "arm"
+num_joints = 2
+
+[kdpp]
+num_trajectories = 3
+steps_per_trajectory = 8
+test_steps = 8
+max_iterations = 2
+dictionary_capacity = 64
+chunk_size = 32
+"""
+
+
+def write(tmp_path, text, name="c.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+@pytest.mark.parametrize("configs", sorted((ROOT / "configs").glob("*.toml")), ids=lambda p: p.name)
+def test_shipped_configs_are_valid(configs):
+    cfg = load_config(configs)
+    assert cfg.kdpp.gamma == 0.95 and cfg.kdpp.eta == 1e-4 and cfg.kdpp.sigma == 0.01
+    assert cfg.kdpp.tol == 1e-4
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("kdpp.gama=0.9", "unknown key kdpp.gama (did you mean 'gamma'?)"),
+        ("kdpp.gamma=1.5", "kdpp.gamma must lie in (0, 1)"),
+        ("kdpp.gamma='high'", "kdpp.gamma must be a number"),
+        ("kdpp.tol=-1e-4", "kdpp.tol must lie in (0, 1)"),
+        ("kdpp.sigma=0", "kdpp.sigma must be > 0"),
+        ("kdpp.num_trajectories=0", "kdpp.num_trajectories must be >= 1"),
+        ("kdpp.dictionary_capacity=10", "kdpp.dictionary_capacity must be at least the 24 samples"),
+        ("kdpp.max_iterations=2.5", "kdpp.max_iterations must be an integer"),
+        ("run.x64=1", "run.x64 must be a boolean"),
+        ("run.precision='fast'", "run.precision must be 'highest', 'high' or 'default'"),
+        ("env.num_jonts=3", "unknown key env.num_jonts for env 'arm' (did you mean 'num_joints'?)"),
+        ("env.name='cartpole'", "env.name: unknown environment 'cartpole'"),
+        ("envv.name='arm'", "unknown section [envv]"),
+        ("kdpp.gamma", "--set expects section.key=value"),
+    ],
+)
+def test_bad_values_name_the_key(tmp_path, override, message):
+    with pytest.raises(ConfigError) as e:
+        load_config(write(tmp_path, TINY), [override])
+    assert message in str(e.value)
+    assert "\n" not in str(e.value)
+
+
+def test_bad_files(tmp_path):
+    with pytest.raises(ConfigError, match="not found"):
+        load_config(tmp_path / "missing.toml")
+    with pytest.raises(ConfigError, match="malformed TOML"):
+        load_config(write(tmp_path, "[kdpp\ngamma = "))
+    with pytest.raises(ConfigError, match="env.name is missing"):
+        load_config(write(tmp_path, "[kdpp]\ngamma = 0.9\n"))
+
+
+def test_override_parsing():
+    assert parse_override("kdpp.eta=1e-3") == ("kdpp", "eta", 1e-3)
+    assert parse_override("env.target=[0.5, 0.1]") == ("env", "target", [0.5, 0.1])
+    assert parse_override("env.name=arm") == ("env", "name", "arm")
+
+
+def test_cli_errors_exit_2_with_one_line(tmp_path, capsys):
+    cfg = write(tmp_path, TINY)
+    assert main([str(cfg), "--set", "kdpp.tol=-1", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["kdpp-train: error: kdpp.tol must lie in (0, 1) (the kernel has k(x, x) = 1), got -1.0"]
+    assert main([str(cfg), "--set", "env.num_joints=0", "--out", str(tmp_path / "o")]) == 2
+    assert "num_joints must be >= 1" in capsys.readouterr().err
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    assert main([str(cfg), "--out", str(blocker)]) == 2
+    assert "is not a directory" in capsys.readouterr().err
+
+
+def test_cli_end_to_end_subprocess(tmp_path):
+    cfg = write(tmp_path, TINY)
+    out = tmp_path / "run"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.run(
+        [sys.executable, "-m", "kdpp_jax.train", str(cfg), "--seeds", "2", "--out", str(out)],
+        capture_output=True, text=True, env=env, timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "success" in proc.stdout and "[" in proc.stderr  # summary line and a progress bar
+    summary = json.loads((out / "summary.json").read_text())
+    for key in ("success_rate", "iterations_to_success", "dictionary_size", "wall_s"):
+        assert key in summary
+    assert len(summary["iterations_to_success"]) == 2 and len(summary["dictionary_size"]) == 2
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert {r["seed"] for r in rows} == {0, 1}
+    for key in ("test_return", "final_reward", "dictionary_size", "samples", "wall_s"):
+        assert key in rows[0]
+    assert json.loads((out / "config.json").read_text())["env"]["num_joints"] == 2

@@ -1,0 +1,112 @@
+import jax.numpy as jnp
+import numpy as np
+from conftest import np_product_gram
+
+from kdpp_jax.dictionary import ald_novelty, empty_dictionary, grow_dictionary
+from kdpp_jax.kernels import KernelParams
+
+PARAMS = KernelParams(1.5, 3.0)
+
+
+def np_grow(s, a, tol, jitter, capacity, ls=(1.5, 3.0)):
+    """Float64 reference of Algorithm 1 lines 7-15: sequential ALD with explicit solves."""
+    chosen = []
+    rejected_full = 0
+    for i in range(len(s)):
+        if not chosen:
+            chosen.append(i)
+            continue
+        ds, da = s[chosen], a[chosen]
+        kmm = np_product_gram(ds, da, ds, da, *ls) + jitter * np.eye(len(chosen))
+        k = np_product_gram(ds, da, s[i : i + 1], a[i : i + 1], *ls)[:, 0]
+        delta = 1.0 - k @ np.linalg.solve(kmm, k)
+        if delta > tol:
+            if len(chosen) < capacity:
+                chosen.append(i)
+            else:
+                rejected_full += 1
+    return chosen, rejected_full
+
+
+def candidates(rng, n=150):
+    s = rng.uniform(-0.8, 0.8, size=(n, 3))
+    a = rng.integers(-1, 2, size=(n, 2)).astype(float)
+    return s, a
+
+
+def test_growth_matches_sequential_reference(x64, rng, maybe_jit):
+    s, a = candidates(rng)
+    want, _ = np_grow(s, a, 1e-3, 1e-8, 1000)
+    assert 20 < len(want) < len(s)  # a non-trivial selection
+    d = empty_dictionary(200, 3, 2, jnp.float64)
+    grow = maybe_jit(grow_dictionary)
+    d, info = grow(d, s, a, jnp.ones(len(s), bool), PARAMS, 1e-3, 1e-8)
+    assert int(d.count) == len(want) == int(info.added)
+    np.testing.assert_allclose(d.states[: len(want)], s[want])
+    np.testing.assert_allclose(d.actions[: len(want)], a[want])
+    # the incremental factor is the Cholesky factor of K_MM + jitter I, identity on padding
+    m = len(want)
+    kmm = np_product_gram(s[want], a[want], s[want], a[want], 1.5, 3.0) + 1e-8 * np.eye(m)
+    np.testing.assert_allclose(d.chol[:m, :m], np.linalg.cholesky(kmm), atol=1e-9)
+    np.testing.assert_allclose(d.chol[m:, m:], np.eye(200 - m))
+    np.testing.assert_allclose(d.chol[m:, :m], 0.0)
+
+
+def test_growth_in_two_batches_equals_one(x64, rng):
+    s, a = candidates(rng)
+    one, _ = grow_dictionary(empty_dictionary(200, 3, 2, jnp.float64), s, a,
+                             jnp.ones(len(s), bool), PARAMS, 1e-3, 1e-8)
+    two = empty_dictionary(200, 3, 2, jnp.float64)
+    for part in (slice(0, 50), slice(50, None)):
+        two, _ = grow_dictionary(two, s[part], a[part], jnp.ones(len(s[part]), bool), PARAMS, 1e-3, 1e-8)
+    assert int(one.count) == int(two.count)
+    np.testing.assert_allclose(one.chol, two.chol, atol=1e-12)
+
+
+def test_novelty_matches_eq19(x64, rng, maybe_jit):
+    s, a = candidates(rng, 40)
+    d, _ = grow_dictionary(empty_dictionary(64, 3, 2, jnp.float64), s[:20], a[:20],
+                           jnp.ones(20, bool), PARAMS, 1e-2, 1e-8)
+    m = int(d.count)
+    ds, da = np.asarray(d.states[:m]), np.asarray(d.actions[:m])
+    kmm = np_product_gram(ds, da, ds, da, 1.5, 3.0) + 1e-8 * np.eye(m)
+    k = np_product_gram(ds, da, s[20:], a[20:], 1.5, 3.0)
+    want = 1.0 - np.einsum("mi,mi->i", k, np.linalg.solve(kmm, k))
+    got = maybe_jit(ald_novelty)(d, s[20:], a[20:], PARAMS)
+    np.testing.assert_allclose(got, want, atol=1e-10)
+    assert bool(jnp.all(got >= -1e-10)) and bool(jnp.all(got <= 1.0))
+
+
+def test_empty_dictionary_novelty_is_one():
+    d = empty_dictionary(8, 2, 1)
+    np.testing.assert_allclose(ald_novelty(d, jnp.ones((3, 2)), jnp.zeros((3, 1)), PARAMS), 1.0)
+
+
+def test_capacity_does_not_change_result(x64, rng):
+    s, a = candidates(rng)
+    small, _ = grow_dictionary(empty_dictionary(100, 3, 2, jnp.float64), s, a,
+                               jnp.ones(len(s), bool), PARAMS, 1e-3, 1e-8)
+    big, _ = grow_dictionary(empty_dictionary(300, 3, 2, jnp.float64), s, a,
+                             jnp.ones(len(s), bool), PARAMS, 1e-3, 1e-8)
+    m = int(small.count)
+    assert m == int(big.count) < 100
+    np.testing.assert_allclose(small.chol[:m, :m], big.chol[:m, :m], atol=1e-13)
+    np.testing.assert_allclose(small.states[:m], big.states[:m])
+
+
+def test_full_buffer_stops_adding_and_counts(x64, rng):
+    s, a = candidates(rng)
+    want, want_rejected = np_grow(s, a, 1e-3, 1e-8, capacity=10)
+    d, info = grow_dictionary(empty_dictionary(10, 3, 2, jnp.float64), s, a,
+                              jnp.ones(len(s), bool), PARAMS, 1e-3, 1e-8)
+    assert int(d.count) == 10 and int(info.rejected_full) == want_rejected > 0
+    np.testing.assert_allclose(d.states, s[want])
+    assert bool(jnp.all(jnp.isfinite(d.chol)))
+
+
+def test_invalid_samples_are_never_offered(x64, rng):
+    s, a = candidates(rng, 30)
+    valid = np.arange(30) % 2 == 0
+    d, _ = grow_dictionary(empty_dictionary(64, 3, 2, jnp.float64), s, a, valid, PARAMS, 1e-3, 1e-8)
+    want, _ = np_grow(s[valid], a[valid], 1e-3, 1e-8, 64)
+    np.testing.assert_allclose(d.states[: int(d.count)], s[valid][want])

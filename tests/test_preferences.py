@@ -1,0 +1,56 @@
+import jax.numpy as jnp
+import numpy as np
+from conftest import np_product_gram
+
+from kdpp_jax.dictionary import empty_dictionary, grow_dictionary
+from kdpp_jax.kernels import KernelParams
+from kdpp_jax.preferences import action_preferences, action_preferences_direct
+
+PARAMS = KernelParams(1.2, 3.0)
+
+
+def setup(rng, capacity=64, dtype=jnp.float64):
+    codes = np.array([[i, j] for i in (-1, 0, 1) for j in (-1, 0, 1)], float)  # 9 actions
+    s = rng.uniform(-1, 1, size=(60, 3))
+    a = codes[rng.integers(0, 9, size=60)]
+    d, _ = grow_dictionary(empty_dictionary(capacity, 3, 2, dtype), s, a, jnp.ones(60, bool),
+                           PARAMS, 1e-3, 1e-9)
+    alpha = jnp.asarray(rng.normal(size=capacity), dtype)  # garbage in padding must be ignored
+    return d, alpha, codes
+
+
+def test_factored_equals_direct_and_reference(x64, rng, maybe_jit):
+    d, alpha, codes = setup(rng)
+    states = rng.uniform(-1, 1, size=(11, 3))
+    fact = maybe_jit(action_preferences)(states, d, alpha, codes, PARAMS)
+    direct = maybe_jit(action_preferences_direct)(states, d, alpha, codes, PARAMS)
+    assert fact.shape == (11, 9)
+    np.testing.assert_allclose(fact, direct, rtol=1e-11, atol=1e-12)
+    m = int(d.count)
+    ref = np.zeros((11, 9))
+    for j, c in enumerate(codes):
+        k = np_product_gram(states, np.tile(c, (11, 1)), np.asarray(d.states[:m]),
+                            np.asarray(d.actions[:m]), 1.2, 3.0)
+        ref[:, j] = k @ np.asarray(alpha[:m])
+    np.testing.assert_allclose(fact, ref, rtol=1e-11, atol=1e-12)
+
+
+def test_float32_factored_close_to_direct(rng):
+    d, alpha, codes = setup(rng, dtype=jnp.float32)
+    states = jnp.asarray(rng.uniform(-1, 1, size=(20, 3)), jnp.float32)
+    fact = action_preferences(states, d, alpha.astype(jnp.float32), codes, PARAMS)
+    direct = action_preferences_direct(states, d, alpha.astype(jnp.float32), codes, PARAMS)
+    np.testing.assert_allclose(fact, direct, rtol=1e-4, atol=1e-4)
+
+
+def test_padding_capacity_does_not_change_preferences(x64, rng):
+    d1, alpha1, codes = setup(np.random.default_rng(3), capacity=64)
+    d2, alpha2, _ = setup(np.random.default_rng(3), capacity=64)
+    m = int(d1.count)
+    # same points in a bigger buffer, different garbage in the padding
+    big = empty_dictionary(128, 3, 2, jnp.float64)._replace(count=d1.count)
+    big = big._replace(states=big.states.at[:64].set(d1.states), actions=big.actions.at[:64].set(d1.actions))
+    alpha_big = jnp.concatenate([alpha1[:m], jnp.full((128 - m,), 7.0)])
+    states = rng.uniform(-1, 1, size=(5, 3))
+    np.testing.assert_allclose(action_preferences(states, d1, alpha1, codes, PARAMS),
+                               action_preferences(states, big, alpha_big, codes, PARAMS), rtol=1e-12)
