@@ -74,6 +74,8 @@ class PlanarArm(Environment):
             action_set = "product" if num_joints <= 4 else "single"
         if action_set == "product" and num_joints > 8:
             raise ValueError(f"action_set='product' with {num_joints} joints gives 3^{num_joints} actions")
+        if len(target) != 2:
+            raise ValueError(f"target must be a planar point (x, y), got {target!r}")
         self.num_joints = num_joints
         self.action_set = action_set
         self.target = jnp.asarray(target, jnp.float32)

@@ -53,6 +53,8 @@ enabled (``with jax.enable_x64(True): ...``).
 
 from __future__ import annotations
 
+import contextlib
+import io
 import math
 from typing import NamedTuple
 
@@ -60,7 +62,10 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
+
+# MJX prints a notice about its optional Warp backend on import; it is not an error here.
+with contextlib.redirect_stdout(io.StringIO()):
+    from mujoco import mjx
 
 from envs.base import Environment, State
 from envs.hand_model import ACTUATOR_NAMES, JOINT_NAMES, HandConstants, build_model

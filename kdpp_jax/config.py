@@ -18,6 +18,7 @@ import dataclasses
 import difflib
 import importlib
 import inspect
+import math
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -81,6 +82,8 @@ def _coerce(key: str, value, default):
     elif isinstance(default, float):
         ok = isinstance(value, (int, float)) and not isinstance(value, bool)
         value = float(value) if ok else value
+        if ok and not math.isfinite(value):
+            raise ConfigError(f"{key} must be a finite number, got {value!r}")
     elif isinstance(default, (list, tuple)):
         ok = isinstance(value, (list, tuple))
         value = tuple(value) if ok else value
@@ -128,6 +131,14 @@ def _check_range(cfg: Config) -> None:
         raise ConfigError(
             f"kdpp.dictionary_capacity must be at least the {k.samples_per_iteration} samples one "
             f"iteration can add (num_trajectories x steps_per_trajectory), got {k.dictionary_capacity}")
+    # int32 counters index the sample store; keep every buffer well inside them
+    need(k.max_iterations <= 100_000, "kdpp.max_iterations", "must be <= 100000")
+    need(k.chunk_size <= 1 << 20, "kdpp.chunk_size", "must be <= 1048576")
+    need(k.dictionary_capacity <= 1 << 17, "kdpp.dictionary_capacity", "must be <= 131072")
+    if k.store_capacity >= 1 << 31:
+        raise ConfigError(
+            f"kdpp.max_iterations x num_trajectories x steps_per_trajectory = {k.store_capacity} "
+            "samples exceeds the 2^31 the sample store can index")
     need(r.seeds >= 1, "run.seeds", "must be >= 1")
     need(r.seed >= 0, "run.seed", "must be >= 0")
     need(r.precision in ("highest", "high", "default"), "run.precision",
@@ -147,6 +158,9 @@ def _check_env(env: dict) -> dict:
         cls = module.environment_class(env["name"])
     except ImportError as e:
         raise ConfigError(f"env.module {module_name!r} cannot be imported: {e}") from None
+    except AttributeError:
+        raise ConfigError(f"env.module {module_name!r} has no environment_class(name) and make(name)"
+                          ) from None
     except (ValueError, KeyError) as e:
         raise ConfigError(f"env.name: {e}") from None
     params = inspect.signature(cls.__init__).parameters
@@ -206,5 +220,8 @@ def load_config(path: str | Path, overrides=()) -> Config:
         section, key, value = parse_override(text)
         if section not in SECTIONS:
             raise ConfigError(f"unknown section [{section}] in --set {text!r}{_suggest(section, SECTIONS)}")
-        data.setdefault(section, {})[key] = value
+        table = data.setdefault(section, {})
+        if not isinstance(table, dict):
+            raise ConfigError(f"[{section}] must be a table of keys")
+        table[key] = value
     return config_from_dict(data)

@@ -71,7 +71,7 @@ class LearnerConfig:
     sigma: float = 0.01
     tol: float = 1e-4
     eta_explore: float = 0.1
-    state_length_scale: float = 2.5
+    state_length_scale: float = 1.5
     action_length_scale: float = 4.0
     dictionary_capacity: int = 2048
     num_trajectories: int = 20
@@ -124,6 +124,8 @@ def dpp_normal_equations(
     Returns the whitened normal equations, whether every target was finite, and the sum of the
     squared targets (a diagnostic of the preferences' scale).
     """
+    if store.capacity % chunk_size:
+        raise ValueError(f"store capacity {store.capacity} is not a multiple of chunk {chunk_size}")
     w = action_weights(d, alpha, action_codes, params, precision)  # (A, C)
     ka = jnp.where(d.mask[None, :], action_gram(action_codes, d.actions, params, precision), 0.0)
     num_chunks = (store.count + chunk_size - 1) // chunk_size

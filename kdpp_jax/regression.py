@@ -108,8 +108,9 @@ def solve_dual_weights(chol, eqs: NormalEquations, sigma) -> tuple[jax.Array, So
 def relative_fit_residual(chol, eqs: NormalEquations, alpha, target_sq) -> jax.Array:
     """``|K_NM alpha - y| / |y|`` from the normal equations alone (no second pass over samples):
     with ``beta = L^T alpha``, ``|K_NM alpha - y|^2 = beta^T P P^T beta - 2 beta^T P y + y^T y``."""
-    beta = chol.T @ alpha
-    sq = beta @ (eqs.gram @ beta) - 2.0 * beta @ eqs.rhs + target_sq
+    dot = lambda x, y: jnp.matmul(x, y, precision=HIGHEST)  # noqa: E731
+    beta = dot(chol.T, alpha)
+    sq = dot(beta, dot(eqs.gram, beta)) - 2.0 * dot(beta, eqs.rhs) + target_sq
     return jnp.sqrt(jnp.maximum(sq, 0.0) / jnp.maximum(target_sq, jnp.finfo(alpha.dtype).tiny))
 
 

@@ -185,7 +185,7 @@ def train(cfg: Config, out_dir: Path, label: str = "kdpp", quiet: bool = False) 
                   f"({cfg.kdpp.dictionary_capacity}) at iteration {t + 1}; the run continues "
                   "without adding points (see dictionary_rejected_full in metrics.jsonl)",
                   file=sys.stderr)
-        rewards = [r for r in final_reward if r is not None]
+        rewards = [r for r in final_reward if r is not None] or [float("nan")]
         progress.update(
             t + 1,
             f"success {sum(successes)}/{k} final reward median {np.median(rewards):.3g} "

@@ -52,6 +52,9 @@ def main(argv=None) -> int:
     try:
         cfg = load_config(args.config, args.set)
         grid = parse_grid(args.grid)
+        for key, values in grid.items():  # every grid value passes the same checks as a config
+            for v in values:
+                load_config(args.config, [*args.set, f"kdpp.{key}={v!r}"])
     except ConfigError as e:
         print(f"sweep: error: {e}", file=sys.stderr)
         return 2

@@ -37,8 +37,12 @@ def write(tmp_path, text, name="c.toml"):
 @pytest.mark.parametrize("configs", sorted((ROOT / "configs").glob("*.toml")), ids=lambda p: p.name)
 def test_shipped_configs_are_valid(configs):
     cfg = load_config(configs)
+    # the paper's settings
     assert cfg.kdpp.gamma == 0.95 and cfg.kdpp.eta == 1e-4 and cfg.kdpp.sigma == 0.01
     assert cfg.kdpp.tol == 1e-4
+    if cfg.env_name == "arm":  # the README's length-scale rule l_s = 0.75 sqrt(N)
+        n = cfg.env["num_joints"]
+        assert abs(cfg.kdpp.state_length_scale - 0.75 * n**0.5) < 0.03 * n**0.5
 
 
 @pytest.mark.parametrize(
@@ -58,12 +62,18 @@ def test_shipped_configs_are_valid(configs):
         ("env.name='cartpole'", "env.name: unknown environment 'cartpole'"),
         ("envv.name='arm'", "unknown section [envv]"),
         ("kdpp.gamma", "--set expects section.key=value"),
+        ("kdpp.eta=inf", "kdpp.eta must be a finite number"),
+        ("kdpp.chunk_size=100000000000", "kdpp.chunk_size must be <= 1048576"),
+        ("env.module='json'", "env.module 'json' has no environment_class"),
+        ("env.target=[1.0, 2.0, 3.0]", None),
     ],
 )
 def test_bad_values_name_the_key(tmp_path, override, message):
+    from kdpp_jax.train import build_env
+
     with pytest.raises(ConfigError) as e:
-        load_config(write(tmp_path, TINY), [override])
-    assert message in str(e.value)
+        build_env(load_config(write(tmp_path, TINY), [override]))  # constructor errors too
+    assert message is None or message in str(e.value)
     assert "\n" not in str(e.value)
 
 

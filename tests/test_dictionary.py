@@ -101,7 +101,22 @@ def test_full_buffer_stops_adding_and_counts(x64, rng):
                               jnp.ones(len(s), bool), PARAMS, 1e-3, 1e-8)
     assert int(d.count) == 10 and int(info.rejected_full) == want_rejected > 0
     np.testing.assert_allclose(d.states, s[want])
-    assert bool(jnp.all(jnp.isfinite(d.chol)))
+    kmm = np_product_gram(s[want], a[want], s[want], a[want], 1.5, 3.0) + 1e-8 * np.eye(10)
+    np.testing.assert_allclose(d.chol, np.linalg.cholesky(kmm), atol=1e-9)
+
+
+def test_buffer_filling_in_a_later_batch(x64, rng):
+    s, a = candidates(rng)
+    want, want_rejected = np_grow(s, a, 1e-3, 1e-8, capacity=30)
+    d = empty_dictionary(30, 3, 2, jnp.float64)
+    rejected = 0
+    for part in (slice(0, 40), slice(40, None)):
+        d, info = grow_dictionary(d, s[part], a[part], jnp.ones(len(s[part]), bool), PARAMS, 1e-3, 1e-8)
+        rejected += int(info.rejected_full)
+    assert int(d.count) == 30 and rejected == want_rejected
+    np.testing.assert_allclose(d.states, s[want])
+    kmm = np_product_gram(s[want], a[want], s[want], a[want], 1.5, 3.0) + 1e-8 * np.eye(30)
+    np.testing.assert_allclose(d.chol, np.linalg.cholesky(kmm), atol=1e-9)
 
 
 def test_invalid_samples_are_never_offered(x64, rng):

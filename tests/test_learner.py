@@ -85,3 +85,73 @@ def test_learner_never_imports_envs():
     for path in root.glob("*.py"):
         text = path.read_text()
         assert "import envs" not in text and "from envs" not in text, path
+
+
+def test_dpp_normal_equations_match_dense_reference(x64, rng):
+    """Lines 16-20 streamed over chunks (the last one partly padding) against a dense float64
+    evaluation of Eq. 9 and the subset-of-regressors solve."""
+    from conftest import np_product_gram
+
+    from kdpp_jax.dictionary import empty_dictionary, grow_dictionary
+    from kdpp_jax.kernels import KernelParams
+    from kdpp_jax.learner import dpp_normal_equations
+    from kdpp_jax.regression import solve_dual_weights
+
+    params, gamma, eta, sigma = KernelParams(1.0, 2.0), 0.9, 0.5, 0.1
+    codes = np.array([[-1.0], [0.0], [1.0]])
+    n, cap = 90, 128
+    obs = rng.uniform(-1, 1, size=(n, 2))
+    nxt = obs + rng.normal(scale=0.1, size=(n, 2))
+    act = rng.integers(0, 3, size=n)
+    rew = rng.normal(size=n)
+    d, _ = grow_dictionary(empty_dictionary(64, 2, 1, jnp.float64), obs, codes[act], jnp.ones(n, bool),
+                           params, 1e-3, 1e-9)
+    m = int(d.count)
+    alpha = jnp.asarray(np.concatenate([rng.normal(size=m), np.zeros(64 - m)]))
+    pad = lambda x: np.concatenate([x, np.zeros((cap - n,) + x.shape[1:], x.dtype)])  # noqa: E731
+    store = empty_store(cap, 2, jnp.float64)._replace(
+        obs=jnp.asarray(pad(obs)), next_obs=jnp.asarray(pad(nxt)), action=jnp.asarray(pad(act), jnp.int32),
+        reward=jnp.asarray(pad(rew)), count=jnp.int32(n))
+    eqs, finite, sq = dpp_normal_equations(d, alpha, store, jnp.asarray(codes), params, gamma, eta, 64)
+    got, _ = solve_dual_weights(d.chol, eqs, sigma)
+
+    ds, da, a_m = np.asarray(d.states[:m]), np.asarray(d.actions[:m]), np.asarray(alpha[:m])
+
+    def psi(states):
+        return np.stack([np_product_gram(states, np.tile(c, (len(states), 1)), ds, da, 1.0, 2.0) @ a_m
+                         for c in codes], axis=1)
+
+    def mop(p):
+        w = np.exp(eta * (p - p.max(1, keepdims=True)))
+        return (w / w.sum(1, keepdims=True) * p).sum(1)
+
+    ps, pn = psi(obs), psi(nxt)
+    y = ps[np.arange(n), act] + rew + gamma * mop(pn) - mop(ps)
+    k = np_product_gram(obs, codes[act], ds, da, 1.0, 2.0)
+    kmm = np_product_gram(ds, da, ds, da, 1.0, 2.0) + 1e-9 * np.eye(m)
+    want = np.linalg.solve(k.T @ k + sigma**2 * kmm, k.T @ y)
+    assert bool(finite)
+    np.testing.assert_allclose(float(sq), y @ y, rtol=1e-10)
+    # alpha itself is ill-determined (entries in the hundreds); the fitted values are not
+    np.testing.assert_allclose(got[:m], want, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(k @ np.asarray(got[:m]), k @ want, rtol=1e-8, atol=1e-8)
+    np.testing.assert_allclose(got[m:], 0.0)
+
+
+def test_run_batched_freezes_seeds_at_success():
+    """iterations_to_success is 1-based and a seed stops changing once it has succeeded."""
+    from kdpp_jax.train import run_batched
+
+    class Stub:  # a learner whose seed b succeeds at iteration target[b] (1-based)
+        def iteration(self, state, key):
+            t, target = state
+            new = (t + 1, target)
+            return new, {"success": t + 1 >= target, "t": t}
+
+    state = (jnp.zeros(3, jnp.int32), jnp.array([2, 5, 99], jnp.int32))
+    seen = []
+    final, success_at = run_batched(Stub(), state, jax.random.split(jax.random.PRNGKey(0), 3), 6,
+                                    lambda t, m, active, wall: seen.append(active.copy()))
+    assert success_at == [2, 5, None]
+    np.testing.assert_array_equal(final[0], [2, 5, 6])  # frozen at success
+    assert len(seen) == 6 and seen[2].tolist() == [False, True, True]

@@ -45,11 +45,11 @@ def test_float32_factored_close_to_direct(rng):
 
 def test_padding_capacity_does_not_change_preferences(x64, rng):
     d1, alpha1, codes = setup(np.random.default_rng(3), capacity=64)
-    d2, alpha2, _ = setup(np.random.default_rng(3), capacity=64)
     m = int(d1.count)
-    # same points in a bigger buffer, different garbage in the padding
+    # the same points in a bigger buffer whose padding holds garbage points and weights
     big = empty_dictionary(128, 3, 2, jnp.float64)._replace(count=d1.count)
-    big = big._replace(states=big.states.at[:64].set(d1.states), actions=big.actions.at[:64].set(d1.actions))
+    big = big._replace(states=big.states.at[:m].set(d1.states[:m]).at[m:].set(0.3),
+                       actions=big.actions.at[:m].set(d1.actions[:m]).at[m:].set(1.0))
     alpha_big = jnp.concatenate([alpha1[:m], jnp.full((128 - m,), 7.0)])
     states = rng.uniform(-1, 1, size=(5, 3))
     np.testing.assert_allclose(action_preferences(states, d1, alpha1, codes, PARAMS),

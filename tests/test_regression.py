@@ -78,7 +78,7 @@ def test_float32_solve_predictions_close_to_float64(rng):
 
 
 def test_cholesky_jitter_escalates_on_failure():
-    # rank-one matrix: plain float32 Cholesky fails; jitter makes it succeed
+    # rank-one minus a small identity (indefinite): plain Cholesky fails; jitter makes it succeed
     v = jnp.arange(1.0, 6.0)
     chol, info = cholesky_with_jitter(jnp.outer(v, v) - 1e-3 * jnp.eye(5))
     assert bool(info.ok) and float(info.jitter) > 0
