@@ -165,6 +165,7 @@ def train(cfg: Config, out_dir: Path, label: str = "kdpp", quiet: bool = False) 
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
     final_reward = [None] * k
+    test_return = [None] * k
     dict_size = [0] * k
     successes = [False] * k
     progress = Progress(cfg.kdpp.max_iterations, label, open(os.devnull, "w") if quiet else sys.stderr)
@@ -177,6 +178,7 @@ def train(cfg: Config, out_dir: Path, label: str = "kdpp", quiet: bool = False) 
             row.update(seed=int(i), wall_s=wall)
             log.write(json.dumps(row) + "\n")
             final_reward[i], dict_size[i] = row["final_reward"], row["dictionary_size"]
+            test_return[i] = row["test_return"]
             successes[i] = successes[i] or row["success"]
         log.flush()
         if np.any(metrics["dictionary_full"]) and not warned:
@@ -210,6 +212,7 @@ def train(cfg: Config, out_dir: Path, label: str = "kdpp", quiet: bool = False) 
         "success_rate": sum(s is not None for s in success_at) / k,
         "iterations_to_success": success_at,
         "final_reward": final_reward,
+        "test_return": test_return,
         "dictionary_size": [int(c) for c in final.dictionary.count],
         "iterations_run": iterations_run,
         "wall_s": wall_s,
