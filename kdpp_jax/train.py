@@ -1,4 +1,5 @@
-"""``kdpp-train CONFIG [--seeds K] [--out DIR] [--set section.key=value ...]``.
+"""``kdpp-train CONFIG [--seeds K] [--out DIR] [--set section.key=value ...]``, or
+``kdpp-train [CONFIG] --resume DIR [--force]``.
 
 Runs KDPP (Algorithm 1) on the configured environment for K independent seeds, vmapped in one
 jitted program, until every seed meets the environment's success criterion in its greedy test
@@ -10,9 +11,17 @@ Writes to DIR (default ``runs/<config name>``):
 * ``config.json``: the resolved configuration;
 * ``metrics.jsonl``: one line per (iteration, seed);
 * ``summary.json``: success rate, iterations to success per seed (null where not reached), dictionary
-  sizes, wall time, and whether any buffer filled.
+  sizes, wall time, and whether any buffer filled;
+* ``ckpt-NNNNN.npz``: the full learner state after NNNNN iterations, saved atomically after every
+  iteration (the newest two are kept; :mod:`kdpp_jax.checkpoint`).
 
-Exit codes: 0 on a completed run (whatever its success rate), 2 on a bad config or command line.
+``--resume DIR`` continues from the newest good checkpoint in DIR (the config is DIR/config.json
+unless CONFIG is given; a CONFIG that differs from the checkpoint's is refused unless ``--force``),
+and gives the same metrics.jsonl and summary.json as an uninterrupted run (except wall times).
+Ctrl-C stops after the iteration in progress, with its checkpoint saved.
+
+Exit codes: 0 on a completed run (whatever its success rate), 2 on a bad config or command line,
+130 when interrupted by Ctrl-C (SIGINT).
 """
 
 from __future__ import annotations
@@ -29,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from kdpp_jax.config import Config, ConfigError, load_config
+from kdpp_jax.config import Config, ConfigError, config_from_dict, load_config, parse_override
 
 PRECISIONS = {"highest": "HIGHEST", "high": "HIGH", "default": "DEFAULT"}
 
@@ -96,12 +105,17 @@ def _jsonable(x):
     return v if math.isfinite(v) else None
 
 
-def run_batched(learner, state, seed_keys, max_iterations: int, on_iteration=None):
+def run_batched(learner, state, seed_keys, max_iterations: int, on_iteration=None,
+                start_iteration: int = 0, success_at=None, after_iteration=None):
     """Runs a batch of independent learners (leading axis B of ``state`` and ``seed_keys``) in one
     vmapped, jitted program until each succeeds or ``max_iterations`` pass.
 
     A learner that has succeeded is frozen: its state stops changing. ``on_iteration(t, metrics,
-    active, wall_s)`` is called after every iteration with host copies of the ``(B,)`` metrics.
+    active, wall_s)`` is called after every iteration with host copies of the ``(B,)`` metrics,
+    then ``after_iteration(t, state, success_at)`` with the state after iteration t (checkpoints).
+    Iteration t uses the keys ``fold_in(seed_keys[b], t)``, so a run resumed with
+    ``start_iteration`` (iterations already done) and the ``success_at`` of the interrupted run
+    repeats the uninterrupted one.
     Returns ``(final_state, success_at)`` with ``success_at[b]`` the 1-based iteration of the first
     successful test rollout, or None.
     """
@@ -115,8 +129,10 @@ def run_batched(learner, state, seed_keys, max_iterations: int, on_iteration=Non
 
     step = jax.jit(jax.vmap(masked_iteration))
     b = seed_keys.shape[0]
-    success_at = [None] * b
-    for t in range(max_iterations):
+    success_at = [None] * b if success_at is None else list(success_at)
+    for t in range(start_iteration, max_iterations):
+        if all(s is not None for s in success_at):
+            break
         active = np.array([s is None for s in success_at])
         keys = jax.vmap(lambda kk: jax.random.fold_in(kk, t))(seed_keys)
         t0 = time.perf_counter()
@@ -127,6 +143,8 @@ def run_batched(learner, state, seed_keys, max_iterations: int, on_iteration=Non
             success_at[i] = t + 1
         if on_iteration is not None:
             on_iteration(t, metrics, active, wall)
+        if after_iteration is not None:
+            after_iteration(t, state, success_at)
         if all(s is not None for s in success_at):
             break
     return state, success_at
@@ -153,24 +171,115 @@ def build_learner(cfg: Config):
     return make_learner(build_env(cfg), cfg.kdpp, precision, dtype)
 
 
-def train(cfg: Config, out_dir: Path, label: str = "kdpp", quiet: bool = False) -> dict:
-    """Runs the configured experiment; returns the summary (also written to ``out_dir``)."""
+class Interrupted(Exception):
+    """Training stopped by SIGINT; ``iteration`` iterations are saved in the newest checkpoint."""
+
+    def __init__(self, iteration: int):
+        super().__init__(iteration)
+        self.iteration = iteration
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _truncate_metrics(path: Path, iterations_done: int) -> None:
+    """Keeps the metrics lines of iterations ``< iterations_done`` (drops later and partial ones)."""
+    if not path.exists():
+        return
+    keep = []
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(row, dict) and isinstance(row.get("iteration"), int) \
+                and row["iteration"] < iterations_done:
+            keep.append(line + "\n")
+    _write_atomic(path, "".join(keep))
+
+
+def train(cfg: Config, out_dir: Path, label: str | None = "kdpp", quiet: bool = False,
+          resume: bool = False, force: bool = False, checkpoint_every: int = 1) -> dict:
+    """Runs the configured experiment; returns the summary (also written to ``out_dir``).
+
+    A checkpoint is saved to ``out_dir`` after every ``checkpoint_every`` iterations (1: every
+    one, the default; 0: only on SIGINT), and always at the last iteration. With ``resume``, training continues
+    from the newest good checkpoint there (:func:`kdpp_jax.checkpoint.load_latest_checkpoint`; a
+    config mismatch raises :class:`ConfigError` unless ``force``). SIGINT stops training after the
+    iteration in progress, with its checkpoint saved, by raising :class:`Interrupted`.
+    """
+    import signal
+
+    stop = []
+    last_saved = [0]
+
+    def on_sigint(signum, frame):
+        if stop:  # a second Ctrl-C: stop now; the newest checkpoint on disk is intact
+            raise KeyboardInterrupt
+        stop.append(signum)
+
+    try:
+        previous_handler = signal.signal(signal.SIGINT, on_sigint)
+    except ValueError:  # not the main thread
+        previous_handler = None
+    try:
+        return _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved,
+                      checkpoint_every)
+    except KeyboardInterrupt:
+        raise Interrupted(last_saved[0]) from None
+    finally:
+        if previous_handler is not None:
+            signal.signal(signal.SIGINT, previous_handler)
+
+
+def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoint_every) -> dict:
     import jax
+
+    from kdpp_jax.checkpoint import list_checkpoints, load_latest_checkpoint, save_checkpoint
 
     learner = build_learner(cfg)
     k = cfg.run.seeds
     state = stack_states([learner.init()] * k)
     seed_keys = jax.random.split(jax.random.PRNGKey(cfg.run.seed), k)
+    config_dict = cfg.to_dict()
 
-    out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
+    start, success_at, prior_wall = 0, None, 0.0
     final_reward = [None] * k
     test_return = [None] * k
     dict_size = [0] * k
     successes = [False] * k
-    progress = Progress(cfg.kdpp.max_iterations, label, open(os.devnull, "w") if quiet else sys.stderr)
     warned = []
-    log = open(out_dir / "metrics.jsonl", "w")
+    ck = load_latest_checkpoint(out_dir, state, config_dict, force) if resume else None
+    if ck is not None:
+        state, start, success_at = ck.state, ck.iteration, ck.success_at
+        e = ck.extra
+        final_reward, test_return = list(e["final_reward"]), list(e["test_return"])
+        dict_size, successes = list(e["dictionary_size"]), list(e["successes"])
+        prior_wall = float(e.get("wall_s", 0.0))
+        if e.get("dictionary_full_warned"):
+            warned.append(None)
+        if label is None:
+            label = e.get("label")
+    if label is None:
+        label = out_dir.name
+    last_saved[0] = start
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    _write_atomic(out_dir / "config.json", json.dumps(config_dict, indent=2) + "\n")
+    if not resume:  # a fresh run in a used directory must not resume from its old checkpoints
+        for _, old in list_checkpoints(out_dir):
+            old.unlink()
+    progress = Progress(cfg.kdpp.max_iterations, label, open(os.devnull, "w") if quiet else sys.stderr)
+    if resume:
+        _truncate_metrics(out_dir / "metrics.jsonl", start)
+    log = open(out_dir / "metrics.jsonl", "a" if resume else "w")
+    t_start = time.perf_counter()
 
     def on_iteration(t, metrics, active, wall):
         for i in np.flatnonzero(active):
@@ -188,21 +297,42 @@ def train(cfg: Config, out_dir: Path, label: str = "kdpp", quiet: bool = False) 
                   "without adding points (see dictionary_rejected_full in metrics.jsonl)",
                   file=sys.stderr)
         rewards = [r for r in final_reward if r is not None] or [float("nan")]
+        returns = [r for r in test_return if r is not None] or [float("nan")]
         progress.update(
             t + 1,
-            f"success {sum(successes)}/{k} final reward median {np.median(rewards):.3g} "
-            f"best {np.max(rewards):.3g} dict {int(np.mean(dict_size))} "
+            f"success {sum(successes)}/{k} test return median {np.median(returns):.4g} "
+            f"final reward median {np.median(rewards):.3g} best {np.max(rewards):.3g} "
+            f"dict {int(np.mean(dict_size))} "
             f"samples {int(metrics['samples'].max())} {wall:.2f}s/it",
         )
 
-    t_start = time.perf_counter()
+    def after_iteration(t, state, success_at):
+        done = t + 1 == cfg.kdpp.max_iterations or all(x is not None for x in success_at)
+        due = checkpoint_every > 0 and (t + 1) % checkpoint_every == 0
+        if not (due or done or stop):
+            return
+        extra = {
+            "final_reward": final_reward, "test_return": test_return,
+            "dictionary_size": [int(x) for x in dict_size],
+            "successes": [bool(x) for x in successes],
+            "wall_s": prior_wall + time.perf_counter() - t_start,
+            "dictionary_full_warned": bool(warned), "label": label,
+        }
+        save_checkpoint(out_dir, state, t + 1, success_at, extra, config_dict)
+        last_saved[0] = t + 1
+        if stop:
+            raise Interrupted(t + 1)
+
     try:
+        if stop:  # Ctrl-C during compilation or loading
+            raise Interrupted(start)
         state, success_at = run_batched(learner, state, seed_keys, cfg.kdpp.max_iterations,
-                                        on_iteration)
+                                        on_iteration, start_iteration=start,
+                                        success_at=success_at, after_iteration=after_iteration)
     finally:
         log.close()
         progress.close()
-    wall_s = time.perf_counter() - t_start
+    wall_s = prior_wall + time.perf_counter() - t_start
     final = jax.device_get(state)
     iterations_run = int(np.max(final.iteration))
     summary = {
@@ -222,19 +352,52 @@ def train(cfg: Config, out_dir: Path, label: str = "kdpp", quiet: bool = False) 
         "samples_dropped": [int(x) for x in final.dropped_samples],
         "device": device_description(),
     }
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    _write_atomic(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary
 
 
 def parse_args(argv):
     p = argparse.ArgumentParser(prog="kdpp-train", description="Train KDPP from a TOML config.")
-    p.add_argument("config", help="TOML config file (see configs/)")
+    p.add_argument("config", nargs="?",
+                   help="TOML config file (see configs/); optional with --resume (DIR/config.json)")
     p.add_argument("--seeds", type=int, help="number of independent seeds (overrides run.seeds)")
     p.add_argument("--out", help="output directory (default runs/<config name>)")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a config value; repeatable")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    return p.parse_args(argv)
+    p.add_argument("--resume", metavar="DIR",
+                   help="continue the run in DIR from its newest good checkpoint")
+    p.add_argument("--force", action="store_true",
+                   help="with --resume: accept a checkpoint written with another config")
+    p.add_argument("--checkpoint-every", type=int, default=1, metavar="N",
+                   help="save the full learner state every N iterations (default 1; 0: only at "
+                        "the end and on Ctrl-C)")
+    args = p.parse_args(argv)
+    if args.config is None and args.resume is None:
+        p.error("the following arguments are required: config (or --resume DIR)")
+    if args.resume is not None and args.out is not None and Path(args.out) != Path(args.resume):
+        p.error("--out and --resume name different directories")
+    if args.force and args.resume is None:
+        p.error("--force needs --resume")
+    return args
+
+
+def _config_from_run_dir(run_dir: Path, overrides) -> Config:
+    path = run_dir / "config.json"
+    if not path.is_file():
+        raise ConfigError(f"--resume {str(run_dir)!r}: no config.json there")
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ConfigError(f"{path}: malformed JSON: {e}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: not a config")
+    for text in overrides:
+        section, key, value = parse_override(text)
+        if section not in data:
+            raise ConfigError(f"unknown section [{section}] in --set {text!r}")
+        data[section][key] = value
+    return config_from_dict(data)
 
 
 def main(argv=None) -> int:
@@ -242,10 +405,18 @@ def main(argv=None) -> int:
     overrides = list(args.set)
     if args.seeds is not None:
         overrides.append(f"run.seeds={args.seeds}")
-    label = Path(args.config).stem
-    out = Path(args.out) if args.out else Path("runs") / label
+    resume = args.resume is not None
+    label = Path(args.config).stem if args.config else None
+    if resume:
+        out = Path(args.resume)
+    else:
+        out = Path(args.out) if args.out else Path("runs") / label
     try:
-        cfg = load_config(args.config, overrides)
+        if args.checkpoint_every < 0:
+            raise ConfigError(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
+        if resume and not out.is_dir():
+            raise ConfigError(f"--resume {str(out)!r} is not a directory")
+        cfg = load_config(args.config, overrides) if args.config else _config_from_run_dir(out, overrides)
         build_env(cfg)  # fail fast on constructor errors, before any compilation
         if out.exists() and not out.is_dir():
             raise ConfigError(f"--out {str(out)!r} exists and is not a directory")
@@ -256,10 +427,16 @@ def main(argv=None) -> int:
             probe.unlink()
         except OSError as e:
             raise ConfigError(f"--out {str(out)!r} is not writable: {e.strerror}") from None
+        summary = train(cfg, out, label, quiet=args.quiet, resume=resume, force=args.force,
+                        checkpoint_every=args.checkpoint_every)
     except ConfigError as e:
         print(f"kdpp-train: error: {e}", file=sys.stderr)
         return 2
-    summary = train(cfg, out, label, quiet=args.quiet)
+    except Interrupted as e:
+        print(f"kdpp-train: interrupted at iteration {e.iteration}; resume with: "
+              f"kdpp-train --resume {out}", file=sys.stderr, flush=True)
+        return 130
+    label = summary["config"]
     its = [s for s in summary["iterations_to_success"] if s is not None]
     print(
         f"{label}: success {len(its)}/{summary['seeds']}"

@@ -1,0 +1,222 @@
+"""Atomic, verified checkpoints of a (batched) learner state.
+
+A checkpoint ``ckpt-{t:05d}.npz`` (t = iterations completed) holds every leaf of the state pytree
+as ``leaf_0000, leaf_0001, ...`` (in ``jax.tree_util.tree_flatten`` order) and a ``meta`` entry:
+UTF-8 JSON bytes with the format version, the config dict, t, ``success_at``, the caller's
+``extra`` dict and a sha256 over the leaves (dtype, shape and bytes of each) and the rest of the
+metadata, so a damaged file is detected rather than resumed from.
+
+Writes go to a temporary file in the same directory, are flushed and fsynced, then renamed onto
+the final name with :func:`os.replace` (atomic on POSIX); the directory is fsynced too. Only the
+newest :data:`KEEP` checkpoints are kept.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from kdpp_jax.config import ConfigError
+
+FORMAT_VERSION = 1
+KEEP = 2
+_NAME = re.compile(r"^ckpt-(\d{5,})\.npz$")
+
+
+class Checkpoint(NamedTuple):
+    state: Any  # the template's pytree type, leaves as jax arrays of the template's dtypes
+    iteration: int  # iterations completed
+    success_at: list
+    extra: dict
+    config: dict
+    path: Path
+
+
+def _normalize(config_dict) -> dict:
+    """The JSON view of a config (tuples become lists), so stored and live configs compare."""
+    return json.loads(json.dumps(config_dict))
+
+
+def _digest(leaves, meta_without_digest: dict) -> str:
+    h = hashlib.sha256()
+    for leaf in leaves:
+        a = np.ascontiguousarray(leaf)
+        h.update(f"{a.dtype.str}{a.shape};".encode())
+        h.update(a.tobytes())
+    h.update(json.dumps(meta_without_digest, sort_keys=True).encode())
+    return h.hexdigest()
+
+
+def checkpoint_path(directory, iteration: int) -> Path:
+    return Path(directory) / f"ckpt-{iteration:05d}.npz"
+
+
+def list_checkpoints(directory) -> list[tuple[int, Path]]:
+    """``(iteration, path)`` of every checkpoint in ``directory``, oldest first."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        return []
+    found = []
+    for p in directory.iterdir():
+        m = _NAME.match(p.name)
+        if m:
+            found.append((int(m.group(1)), p))
+    return sorted(found)
+
+
+def _fsync_dir(directory: Path) -> None:
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def save_checkpoint(directory, state, iteration: int, success_at, extra: dict, config_dict) -> Path:
+    """Writes ``state`` after ``iteration`` completed iterations; returns the checkpoint's path."""
+    import jax
+
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    leaves = [np.asarray(x) for x in jax.tree_util.tree_flatten(jax.device_get(state))[0]]
+    meta = {
+        "format_version": FORMAT_VERSION,
+        "iteration": int(iteration),
+        "success_at": [None if s is None else int(s) for s in success_at],
+        "extra": _normalize(extra),
+        "config": _normalize(config_dict),
+        "num_leaves": len(leaves),
+    }
+    meta["sha256"] = _digest(leaves, meta)
+    arrays = {f"leaf_{i:04d}": a for i, a in enumerate(leaves)}
+    arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+
+    final = checkpoint_path(directory, iteration)
+    fd, tmp = tempfile.mkstemp(prefix=f".{final.name}.", suffix=".tmp", dir=directory)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **arrays)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, final)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+    _fsync_dir(directory)
+    for _, old in list_checkpoints(directory)[:-KEEP]:
+        try:
+            old.unlink()
+        except OSError:
+            pass
+    for p in directory.glob(".ckpt-*.tmp"):  # left by a process killed mid-write
+        try:
+            p.unlink()
+        except OSError:
+            pass
+    return final
+
+
+def _read(path: Path):
+    """``(meta, leaves)`` of a checkpoint; raises ``ValueError`` when it is damaged."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(bytes(z["meta"]).decode())
+            n = int(meta["num_leaves"])
+            leaves = [z[f"leaf_{i:04d}"] for i in range(n)]
+    except Exception as e:  # truncated zip, bad CRC, missing entry, bad JSON, ...
+        raise ValueError(f"{type(e).__name__}: {e}".splitlines()[0] if str(e) else type(e).__name__)
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise ValueError(f"format version {meta.get('format_version')!r}, expected {FORMAT_VERSION}")
+    stored = meta.pop("sha256", None)
+    if stored != _digest(leaves, meta):
+        raise ValueError("checksum mismatch")
+    return meta, leaves
+
+
+def _first_difference(a, b, prefix=""):
+    """The dotted key of the first difference between two JSON values, or None."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in list(a) + [k for k in b if k not in a]:
+            key = f"{prefix}.{k}" if prefix else str(k)
+            if k not in a or k not in b:
+                return key
+            d = _first_difference(a[k], b[k], key)
+            if d is not None:
+                return d
+        return None
+    return None if a == b else (prefix or "<config>")
+
+
+def _lookup(config: dict, dotted: str):
+    node = config
+    for part in dotted.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return "<missing>"
+        node = node[part]
+    return node
+
+
+def load_latest_checkpoint(directory, template_state, config_dict, force: bool = False,
+                           stream=None) -> Checkpoint | None:
+    """The newest checkpoint in ``directory`` that reads and verifies, restored into the treedef
+    and dtypes of ``template_state``; None when there is none.
+
+    A damaged checkpoint is skipped with a one-line warning on ``stream`` (stderr). A checkpoint
+    written with a config other than ``config_dict`` raises :class:`ConfigError` naming the first
+    differing key, unless ``force``; a checkpoint whose arrays do not fit the template (e.g. another
+    number of seeds or another capacity) raises :class:`ConfigError` even with ``force``.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    stream = sys.stderr if stream is None else stream
+    want = _normalize(config_dict)
+    for _, path in reversed(list_checkpoints(directory)):
+        try:
+            meta, leaves = _read(path)
+        except ValueError as e:
+            print(f"kdpp-train: warning: skipping damaged checkpoint {path} ({e})", file=stream,
+                  flush=True)
+            continue
+        key = _first_difference(meta["config"], want)
+        if key is not None and not force:
+            raise ConfigError(
+                f"checkpoint {path} was written with another config: {key} is "
+                f"{json.dumps(_lookup(meta['config'], key))} there and {json.dumps(_lookup(want, key))} "
+                "here (pass --force to resume anyway)")
+        t_leaves, treedef = jax.tree_util.tree_flatten(template_state)
+        if len(t_leaves) != len(leaves):
+            raise ConfigError(f"checkpoint {path} holds {len(leaves)} arrays, the learner state "
+                              f"{len(t_leaves)}: it cannot be resumed with this code")
+        restored = []
+        for i, (t, a) in enumerate(zip(t_leaves, leaves)):
+            if tuple(np.shape(t)) != a.shape:
+                raise ConfigError(
+                    f"checkpoint {path} does not fit this config: array {i} has shape {a.shape}, "
+                    f"the learner state {tuple(np.shape(t))} (seeds or capacities differ)")
+            restored.append(jnp.asarray(a.astype(np.dtype(t.dtype), copy=False)))
+        return Checkpoint(
+            state=jax.tree_util.tree_unflatten(treedef, restored),
+            iteration=int(meta["iteration"]),
+            success_at=list(meta["success_at"]),
+            extra=meta["extra"],
+            config=meta["config"],
+            path=path,
+        )
+    return None

@@ -1,0 +1,261 @@
+"""Checkpoints: exact round trip, damaged files skipped, config mismatches refused, and a killed or
+interrupted ``kdpp-train`` that resumes to the same metrics as an uninterrupted run."""
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from kdpp_jax.checkpoint import list_checkpoints, load_latest_checkpoint, save_checkpoint
+from kdpp_jax.config import ConfigError, load_config
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# TINY of test_config.py with 6 iterations and a little more work per iteration, so that a
+# subprocess can be signalled between two checkpoints
+TINY6 = """
+[env]
+name = "arm"
+num_joints = 2
+
+[kdpp]
+num_trajectories = 5
+steps_per_trajectory = 12
+test_steps = 8
+max_iterations = 6
+dictionary_capacity = 96
+chunk_size = 32
+"""
+
+ENV = dict(os.environ, PYTHONPATH=str(ROOT))
+
+
+def write(tmp_path, text, name="tiny.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+@pytest.fixture
+def learner_state(tmp_path):
+    """A real batched LearnerState (2 seeds, float32) with every leaf filled with random values."""
+    from kdpp_jax.learner import make_learner
+    from kdpp_jax.train import build_env, stack_states
+
+    cfg = load_config(write(tmp_path, TINY6))
+    learner = make_learner(build_env(cfg), cfg.kdpp, dtype=np.float32)
+    state = stack_states([learner.init()] * 2)
+    rng = np.random.default_rng(0)
+
+    def fill(x):
+        x = np.asarray(x)
+        if x.dtype == bool:
+            return rng.random(x.shape) < 0.5
+        if np.issubdtype(x.dtype, np.integer):
+            return rng.integers(-1000, 1000, x.shape).astype(x.dtype)
+        return rng.standard_normal(x.shape).astype(x.dtype)
+
+    return cfg, jax.tree_util.tree_map(fill, state), state
+
+
+def assert_same_tree(a, b):
+    la, ta = jax.tree_util.tree_flatten(a)
+    lb, tb = jax.tree_util.tree_flatten(b)
+    assert ta == tb
+    for x, y in zip(la, lb):
+        assert np.asarray(x).dtype == np.asarray(y).dtype
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+EXTRA = {"final_reward": [-1.5, None], "test_return": [-3.0, None], "dictionary_size": [4, 5],
+         "successes": [True, False]}
+
+
+def test_round_trip_is_exact_and_keeps_two(tmp_path, learner_state):
+    cfg, state, template = learner_state
+    d = tmp_path / "ck"
+    for t in (1, 2, 3):
+        save_checkpoint(d, state, t, [1, None], EXTRA, cfg.to_dict())
+    assert [t for t, _ in list_checkpoints(d)] == [2, 3]
+    assert sorted(p.name for p in d.iterdir()) == ["ckpt-00002.npz", "ckpt-00003.npz"]  # no temps
+    ck = load_latest_checkpoint(d, template, cfg.to_dict())
+    assert ck.iteration == 3 and ck.success_at == [1, None] and ck.extra == EXTRA
+    assert ck.path.name == "ckpt-00003.npz"
+    assert_same_tree(ck.state, state)
+    assert load_latest_checkpoint(tmp_path / "empty", template, cfg.to_dict()) is None
+
+
+@pytest.mark.parametrize("damage", ["truncate", "flip"])
+def test_damaged_newest_is_skipped(tmp_path, learner_state, capsys, damage):
+    cfg, state, template = learner_state
+    d = tmp_path / "ck"
+    save_checkpoint(d, state, 1, [None, None], EXTRA, cfg.to_dict())
+    other = jax.tree_util.tree_map(lambda x: x + 1, state)
+    newest = save_checkpoint(d, other, 2, [None, None], EXTRA, cfg.to_dict())
+    data = bytearray(newest.read_bytes())
+    if damage == "truncate":
+        data = data[: len(data) // 2]
+    else:
+        data[len(data) // 3] ^= 0xFF
+    newest.write_bytes(bytes(data))
+    ck = load_latest_checkpoint(d, template, cfg.to_dict())
+    assert ck.iteration == 1
+    assert_same_tree(ck.state, state)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "ckpt-00002.npz" in err[0] and "warning" in err[0]
+
+
+def test_config_mismatch(tmp_path, learner_state):
+    cfg, state, template = learner_state
+    d = tmp_path / "ck"
+    save_checkpoint(d, state, 1, [None, None], EXTRA, cfg.to_dict())
+    other = load_config(write(tmp_path, TINY6, "b.toml"), ["kdpp.gamma=0.9"]).to_dict()
+    with pytest.raises(ConfigError) as e:
+        load_latest_checkpoint(d, template, other)
+    assert "kdpp.gamma" in str(e.value) and "\n" not in str(e.value)
+    ck = load_latest_checkpoint(d, template, other, force=True)
+    assert ck.iteration == 1
+    assert_same_tree(ck.state, state)
+    # arrays that cannot fit the template are refused even with force
+    from kdpp_jax.train import stack_states
+    three = stack_states([jax.tree_util.tree_map(lambda x: x[0], template)] * 3)
+    with pytest.raises(ConfigError, match="does not fit"):
+        load_latest_checkpoint(d, three, other, force=True)
+
+
+# --- the command line ---------------------------------------------------------------------------
+
+
+def start(args, out_dir, log_name):
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    log = open(out_dir.parent / log_name, "w+")
+    proc = subprocess.Popen([sys.executable, "-m", "kdpp_jax.train", *map(str, args)],
+                            stdout=log, stderr=subprocess.STDOUT, text=True, env=ENV)
+    return proc, log
+
+
+def run(args, out_dir, log_name, timeout=240):
+    proc, log = start(args, out_dir, log_name)
+    proc.wait(timeout=timeout)
+    log.seek(0)
+    return proc.returncode, log.read()
+
+
+def wait_for(path: Path, proc, timeout=240):
+    deadline = time.monotonic() + timeout
+    while not path.exists():
+        assert proc.poll() is None, "the run ended before the checkpoint appeared"
+        assert time.monotonic() < deadline
+        time.sleep(0.002)
+
+
+def rows(out_dir):
+    out = []
+    for line in (out_dir / "metrics.jsonl").read_text().splitlines():
+        r = json.loads(line)
+        r.pop("wall_s")
+        out.append(r)
+    return out
+
+
+def summary(out_dir):
+    s = json.loads((out_dir / "summary.json").read_text())
+    s.pop("wall_s"), s.pop("wall_s_per_iteration")
+    return s
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """An uninterrupted run, started in the background (it overlaps the first test using it)."""
+    base = tmp_path_factory.mktemp("ref")
+    cfg = write(base, TINY6)
+    out = base / "run"
+    proc, log = start([cfg, "--seeds", 2, "--out", out, "--quiet"], out, "ref.log")
+    state = {}
+
+    def get():
+        if not state:
+            proc.wait(timeout=240)
+            log.seek(0)
+            assert proc.returncode == 0, log.read()
+            state.update(rows=rows(out), summary=summary(out))
+            assert len(state["rows"]) == 2 * state["summary"]["iterations_run"]
+        return state
+
+    yield get
+    if proc.poll() is None:
+        proc.kill()
+
+
+def test_killed_run_resumes_identically(tmp_path, reference):
+    cfg = write(tmp_path, TINY6)
+    out = tmp_path / "run"
+    proc, _ = start([cfg, "--seeds", 2, "--out", out], out, "killed.log")
+    try:
+        wait_for(out / "ckpt-00002.npz", proc)
+        proc.send_signal(signal.SIGKILL)
+        assert proc.wait(timeout=60) == -signal.SIGKILL
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert not (out / "summary.json").exists()
+    done = list_checkpoints(out)[-1][0]
+    assert 2 <= done < 6
+    rc, log = run(["--resume", out], out, "resumed.log")
+    assert rc == 0, log
+    ref = reference()
+    assert rows(out) == ref["rows"]
+    assert summary(out) == ref["summary"]
+
+
+def test_sigint_saves_and_resumes(tmp_path, reference):
+    cfg = write(tmp_path, TINY6)
+    out = tmp_path / "run"
+    proc, log = start([cfg, "--seeds", 2, "--out", out], out, "sigint.log")
+    try:
+        wait_for(out / "ckpt-00001.npz", proc)
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=120) == 130
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    log.seek(0)
+    text = log.read()
+    assert "Traceback" not in text
+    m = re.search(r"^kdpp-train: interrupted at iteration (\d+); resume with: "
+                  r"kdpp-train --resume (.+)$", text, re.M)
+    assert m, text
+    n = int(m.group(1))
+    assert 1 <= n < 6 and m.group(2) == str(out)
+    assert list_checkpoints(out)[-1][0] == n
+    # a config that differs from the checkpoint's is refused (one line, exit 2), unless --force
+    other = write(tmp_path, TINY6.replace("num_trajectories = 5", "num_trajectories = 5\ngamma = 0.9"),
+                  "other.toml")
+    rc, err = run([other, "--seeds", 2, "--resume", out], out, "mismatch.log")
+    assert rc == 2 and "kdpp.gamma" in err and len(err.strip().splitlines()) == 1, err
+    rc, err = run([cfg, "--seeds", 2, "--resume", out, "--quiet"], out, "resumed.log")
+    assert rc == 0, err
+    ref = reference()
+    assert rows(out) == ref["rows"]
+    assert summary(out) == ref["summary"]
+
+
+def test_checkpoint_every_zero_saves_only_the_end(tmp_path):
+    cfg = write(tmp_path, TINY6)
+    out = tmp_path / "run"
+    code, text = run([cfg, "--seeds", 1, "--out", out, "--quiet", "--checkpoint-every", 0], out,
+                     "every0.log")
+    assert code == 0, text
+    names = sorted(p.name for p in out.glob("ckpt-*.npz"))
+    done = json.loads((out / "summary.json").read_text())["iterations_run"]
+    assert names == [f"ckpt-{done:05d}.npz"]
+    code, text = run([cfg, "--out", out, "--checkpoint-every", -1], out, "bad.log")
+    assert code == 2 and "--checkpoint-every must be >= 0" in text
