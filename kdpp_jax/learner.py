@@ -234,7 +234,7 @@ class Learner:
         alpha, targets_finite, solve_ok, target_sq, fit_residual, solve_jitter = jax.lax.fori_loop(
             0, c.sweeps, sweep, (alpha, jnp.array(True), jnp.array(True), zero, zero, zero))
 
-        test, _, final = self.test_rollout(d, alpha, params)
+        test, test_metrics, final = self.test_rollout(d, alpha, params)
         rewards = test.reward
         new_state = LearnerState(
             dictionary=d,
@@ -264,6 +264,9 @@ class Learner:
             "solve_jitter": solve_jitter,
         }
         metrics.update({f"test_{k}": v for k, v in final.metrics.items()})
+        # per-step traces of the greedy test rollout, (test_steps,) each: reward and env metrics
+        metrics["trace_reward"] = rewards
+        metrics.update({f"trace_{k}": v for k, v in test_metrics.items()})
         return new_state, metrics
 
 

@@ -97,6 +97,8 @@ class Progress:
 
 def _jsonable(x):
     x = np.asarray(x)
+    if x.ndim:
+        return [_jsonable(v) for v in x]
     if x.dtype == bool:
         return bool(x)
     if np.issubdtype(x.dtype, np.integer):

@@ -124,4 +124,8 @@ def test_cli_end_to_end_subprocess(tmp_path):
     assert {r["seed"] for r in rows} == {0, 1}
     for key in ("test_return", "final_reward", "dictionary_size", "samples", "wall_s"):
         assert key in rows[0]
+    # per-step traces of the greedy test rollout (test_steps = 8)
+    assert len(rows[0]["trace_reward"]) == 8 and len(rows[0]["trace_distance"]) == 8
+    np_sum = sum(rows[0]["trace_reward"])
+    assert abs(np_sum - rows[0]["test_return"]) < 1e-6 * max(1.0, abs(np_sum))
     assert json.loads((out / "config.json").read_text())["env"]["num_joints"] == 2

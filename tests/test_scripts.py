@@ -1,0 +1,25 @@
+"""Smoke tests of the plotting script on a synthetic run directory."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_plot_trace_writes_png(tmp_path):
+    pytest.importorskip("matplotlib")
+    rows = [{"seed": 0, "iteration": t, "success": t == 2,
+             "trace_cap_angle": [0.01 * t * k for k in range(10)]} for t in range(3)]
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "plot_trace.py"), str(tmp_path)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    png = tmp_path / "trace_cap_angle.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    bad = subprocess.run([sys.executable, str(ROOT / "scripts" / "plot_trace.py"), str(tmp_path),
+                          "--metric", "nope"], capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "no trace_nope" in bad.stderr
