@@ -257,6 +257,7 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
     dict_size = [0] * k
     successes = [False] * k
     warned = []
+    faults = []
     ck = load_latest_checkpoint(out_dir, state, config_dict, force) if resume else None
     if ck is not None:
         state, start, success_at = ck.state, ck.iteration, ck.success_at
@@ -266,6 +267,7 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
         prior_wall = float(e.get("wall_s", 0.0))
         if e.get("dictionary_full_warned"):
             warned.append(None)
+        faults.extend(e.get("numerical_faults", []))
         if label is None:
             label = e.get("label")
     if label is None:
@@ -292,6 +294,13 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
             test_return[i] = row["test_return"]
             successes[i] = successes[i] or row["success"]
         log.flush()
+        for i in np.flatnonzero(active):
+            bad = [q for q, flag in (("DPP targets", "targets_finite"), ("solve", "solve_ok"))
+                   if not bool(metrics[flag][i])]
+            for q in bad:
+                faults.append({"seed": int(i), "iteration": int(t), "quantity": q})
+                print(f"{label}: warning: seed {i}, iteration {t}: non-finite {q}; the previous "
+                      "alpha was kept", file=sys.stderr)
         if np.any(metrics["dictionary_full"]) and not warned:
             warned.append(t)
             print(f"{label}: warning: the dictionary reached its capacity "
@@ -318,7 +327,7 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
             "dictionary_size": [int(x) for x in dict_size],
             "successes": [bool(x) for x in successes],
             "wall_s": prior_wall + time.perf_counter() - t_start,
-            "dictionary_full_warned": bool(warned), "label": label,
+            "dictionary_full_warned": bool(warned), "label": label, "numerical_faults": faults,
         }
         save_checkpoint(out_dir, state, t + 1, success_at, extra, config_dict)
         last_saved[0] = t + 1
@@ -352,6 +361,7 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
         "dictionary_full": [bool(c >= cfg.kdpp.dictionary_capacity) for c in final.dictionary.count],
         "dictionary_rejected_full": [int(x) for x in final.rejected_full],
         "samples_dropped": [int(x) for x in final.dropped_samples],
+        "numerical_faults": faults,
         "device": device_description(),
     }
     _write_atomic(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")

@@ -155,3 +155,20 @@ def test_run_batched_freezes_seeds_at_success():
     assert success_at == [2, 5, None]
     np.testing.assert_array_equal(final[0], [2, 5, 6])  # frozen at success
     assert len(seen) == 6 and seen[2].tolist() == [False, True, True]
+
+
+def test_non_finite_targets_keep_the_last_good_alpha():
+    """A NaN reward poisons the targets: the iteration flags it and keeps the previous alpha."""
+
+    class NanArm(PlanarArm):
+        def step(self, state, action):
+            nxt = super().step(state, action)
+            return nxt._replace(reward=jnp.where(nxt.obs[0] > 0.2, jnp.nan, nxt.reward))
+
+    learner = make_learner(NanArm(2), LearnerConfig(**SMALL))
+    state = learner.init()
+    step = jax.jit(learner.iteration)
+    state, m0 = step(state, jax.random.PRNGKey(0))
+    assert not bool(m0["targets_finite"]) and not bool(m0["solve_ok"])
+    assert bool(jnp.all(state.alpha == 0.0))  # alpha_0 = 0 kept
+    assert bool(jnp.all(jnp.isfinite(state.dictionary.chol)))

@@ -23,3 +23,19 @@ def test_plot_trace_writes_png(tmp_path):
     bad = subprocess.run([sys.executable, str(ROOT / "scripts" / "plot_trace.py"), str(tmp_path),
                           "--metric", "nope"], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "no trace_nope" in bad.stderr
+
+
+def test_kdpp_plot_learning_curves(tmp_path):
+    pytest.importorskip("matplotlib")
+    from kdpp_jax.plot import curves, main
+
+    run = tmp_path / "run"
+    run.mkdir()
+    rows = [{"seed": s, "iteration": t, "test_return": -100.0 + 10 * t + s, "final_reward": -5.0 + t,
+             "dictionary_size": 10 * t, "wall_s": 0.5} for s in range(2) for t in range(4 if s else 2)]
+    (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    c = curves(run)
+    assert c["test_return"].shape == (4, 2)
+    assert c["test_return"][3, 0] == c["test_return"][1, 0]  # seed 0 froze after iteration 1
+    assert main([str(run)]) == 0 and (run / "learning_curves.png").read_bytes()[:4] == b"\x89PNG"
+    assert main([str(tmp_path / "missing")]) == 2
