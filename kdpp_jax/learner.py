@@ -245,6 +245,12 @@ class Learner:
             dropped_samples=state.dropped_samples + dropped,
             hyper=h,
         )
+        # A numerical fault (non-finite samples, targets or solve) keeps the last good state whole:
+        # the iteration's samples are not stored, so they cannot poison later iterations.
+        good = (targets_finite & solve_ok & jnp.all(jnp.isfinite(flat.obs))
+                & jnp.all(jnp.isfinite(flat.reward)) & jnp.all(jnp.isfinite(flat.next_obs)))
+        new_state = jax.tree_util.tree_map(lambda n, o: jnp.where(good, n, o), new_state,
+                                           state._replace(iteration=state.iteration + 1))
         metrics = {
             "iteration": state.iteration,
             "test_return": jnp.sum(rewards),
@@ -258,6 +264,7 @@ class Learner:
             "samples_dropped": new_state.dropped_samples,
             "targets_finite": targets_finite,
             "solve_ok": solve_ok,
+            "state_kept": ~good,  # a fault: the previous state was kept
             "explore_return": jnp.mean(jnp.sum(tr.reward, axis=1)),
             "target_rms": jnp.sqrt(target_sq / samples.count),
             "fit_residual": fit_residual,  # |K alpha - O Psi| / |O Psi| on the stored samples
@@ -266,6 +273,7 @@ class Learner:
         metrics.update({f"test_{k}": v for k, v in final.metrics.items()})
         # per-step traces of the greedy test rollout, (test_steps,) each: reward and env metrics
         metrics["trace_reward"] = rewards
+        metrics["trace_obs"] = test.next_obs  # (test_steps, ds) states reached
         metrics.update({f"trace_{k}": v for k, v in test_metrics.items()})
         return new_state, metrics
 

@@ -100,6 +100,10 @@ def test_cli_errors_exit_2_with_one_line(tmp_path, capsys):
     assert err == ["kdpp-train: error: kdpp.tol must lie in (0, 1) (the kernel has k(x, x) = 1), got -1.0"]
     assert main([str(cfg), "--set", "env.num_joints=0", "--out", str(tmp_path / "o")]) == 2
     assert "num_joints must be >= 1" in capsys.readouterr().err
+    assert main([str(cfg), "--out", "/proc/kdpp-unwritable"]) == 2
+    assert "is not writable" in capsys.readouterr().err
+    assert main(["--resume", str(tmp_path / "nope")]) == 2
+    assert "is not a directory" in capsys.readouterr().err
     blocker = tmp_path / "file"
     blocker.write_text("")
     assert main([str(cfg), "--out", str(blocker)]) == 2

@@ -166,9 +166,11 @@ def test_non_finite_targets_keep_the_last_good_alpha():
             return nxt._replace(reward=jnp.where(nxt.obs[0] > 0.2, jnp.nan, nxt.reward))
 
     learner = make_learner(NanArm(2), LearnerConfig(**SMALL))
-    state = learner.init()
+    state0 = learner.init()
     step = jax.jit(learner.iteration)
-    state, m0 = step(state, jax.random.PRNGKey(0))
-    assert not bool(m0["targets_finite"]) and not bool(m0["solve_ok"])
+    state, m0 = step(state0, jax.random.PRNGKey(0))
+    assert not bool(m0["targets_finite"]) and not bool(m0["solve_ok"]) and bool(m0["state_kept"])
     assert bool(jnp.all(state.alpha == 0.0))  # alpha_0 = 0 kept
+    assert int(state.samples.count) == 0 and int(state.dictionary.count) == 0  # nothing stored
+    assert int(state.iteration) == 1
     assert bool(jnp.all(jnp.isfinite(state.dictionary.chol)))

@@ -39,3 +39,25 @@ def test_kdpp_plot_learning_curves(tmp_path):
     assert c["test_return"][3, 0] == c["test_return"][1, 0]  # seed 0 froze after iteration 1
     assert main([str(run)]) == 0 and (run / "learning_curves.png").read_bytes()[:4] == b"\x89PNG"
     assert main([str(tmp_path / "missing")]) == 2
+
+
+def test_draw_arm_writes_png(tmp_path):
+    pytest.importorskip("matplotlib")
+    rows = [{"seed": 0, "iteration": 0, "final_reward": -3.0,
+             "trace_obs": [[0.05 * k, -0.05 * k, 0.0] for k in range(1, 9)]}]
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    (tmp_path / "config.json").write_text(json.dumps({"env": {"name": "arm", "num_joints": 3}}))
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "draw_arm.py"), str(tmp_path)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert (tmp_path / "arm_reaching.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_link_points_by_hand():
+    sys.path.insert(0, str(ROOT / "scripts"))
+    from draw_arm import link_points
+
+    import numpy as np
+
+    pts = link_points(np.array([np.pi / 2, -np.pi / 2]))
+    np.testing.assert_allclose(pts, [[0, 0], [0, 0.5], [0.5, 0.5]], atol=1e-12)
