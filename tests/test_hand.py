@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import enable_x64
 
 import envs
 from envs.hand import (
@@ -42,14 +43,6 @@ F32_ATOL = {"qpos": 3e-3, "qvel": 1e-2, "act": 2e-5}
 # tolerance 1e-8 the two stop iterating at different points (MJX tests convergence before its first
 # iteration, C after it) and differ by up to 3.9e-7 rad / 1.7e-6 rad/s on the same sequence.
 F64_ATOL = 1e-11
-
-
-def _x64():
-    """float64 context (``jax.enable_x64`` in newer jax, ``jax.experimental`` in older)."""
-    ctx = getattr(jax, "enable_x64", None)
-    if ctx is None:
-        from jax.experimental import enable_x64 as ctx
-    return ctx(True)
 
 
 def _rollout_fn(env):
@@ -193,7 +186,7 @@ def test_mjx_matches_c_mujoco_float32(env, batch, which):
 def test_mjx_matches_c_mujoco_float64():
     rng = np.random.default_rng(3)
     actions = np.concatenate([SCRIPT[:12], rng.integers(0, NUM_ACTIONS, 12)]).astype(np.int32)
-    with _x64():
+    with enable_x64():
         env = PamHand(dtype="float64", constants=HandConstants(solver_tolerance=0.0))
         _, traj = jax.jit(_rollout_fn(env))(jax.random.PRNGKey(0), jnp.asarray(actions))
         traj = jax.tree_util.tree_map(np.asarray, traj)
