@@ -85,6 +85,27 @@ def _fsync_dir(directory: Path) -> None:
         os.close(fd)
 
 
+def write_atomic(path, write) -> None:
+    """Calls ``write(binary_file)`` on a temporary file beside ``path``, flushes and fsyncs it, then
+    renames it onto ``path`` (atomic on POSIX) and fsyncs the directory. A failed write leaves
+    ``path`` as it was."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+    _fsync_dir(path.parent)
+
+
 def save_checkpoint(directory, state, iteration: int, success_at, extra: dict, config_dict) -> Path:
     """Writes ``state`` after ``iteration`` completed iterations; returns the checkpoint's path."""
     import jax
@@ -105,20 +126,7 @@ def save_checkpoint(directory, state, iteration: int, success_at, extra: dict, c
     arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
 
     final = checkpoint_path(directory, iteration)
-    fd, tmp = tempfile.mkstemp(prefix=f".{final.name}.", suffix=".tmp", dir=directory)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, final)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-    _fsync_dir(directory)
+    write_atomic(final, lambda f: np.savez(f, **arrays))
     for _, old in list_checkpoints(directory)[:-KEEP]:
         try:
             old.unlink()

@@ -182,12 +182,9 @@ class Interrupted(Exception):
 
 
 def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    from kdpp_jax.checkpoint import write_atomic
+
+    write_atomic(path, lambda f: f.write(text.encode()))
 
 
 def _truncate_metrics(path: Path, iterations_done: int) -> None:
