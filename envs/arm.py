@@ -56,7 +56,11 @@ def end_effector(theta: jax.Array) -> jax.Array:
 
 
 class PlanarArm(Environment):
-    """N-DOF planar arm (static structure only; see the module docstring)."""
+    """N-DOF planar arm (static structure only; see the module docstring).
+
+    ``observation_bounds``: ``(low, high)``, two ``(N,)`` float arrays, -/+ ``joint_limit``: the
+    range the joint angles are clipped to (the RBF grid of the DPP and LSPI baselines spans it).
+    """
 
     def __init__(
         self,
@@ -85,6 +89,8 @@ class PlanarArm(Environment):
         self.joint_limit = float(joint_limit)
         self.action_codes = jnp.asarray(arm_action_codes(num_joints, action_set))
         self.observation_size = num_joints
+        self.observation_bounds = (np.full(num_joints, -self.joint_limit),
+                                   np.full(num_joints, self.joint_limit))
 
     def reward(self, theta: jax.Array) -> jax.Array:
         d = end_effector(theta) - self.target

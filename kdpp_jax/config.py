@@ -1,12 +1,15 @@
 """Typed, validated run configuration: TOML files plus ``--set section.key=value`` overrides.
 
-A config has three sections:
+A config has four sections:
 
 * ``[env]``: ``name`` (``"arm"`` or ``"hand"``), ``module`` (the Python module whose
   ``make(name, **kwargs)`` builds it, default ``"envs"``), and every other key is a keyword of that
   environment's constructor, checked against its signature.
 * ``[kdpp]``: the fields of :class:`kdpp_jax.learner.LearnerConfig`.
 * ``[run]``: :class:`RunConfig` (seeds, numerics).
+* ``[algo]`` (optional): :class:`AlgoConfig`, which learner runs (KDPP or one of the paper's
+  baselines, :mod:`kdpp_jax.baselines`) and the baselines' own settings; the baselines take every
+  shared setting (I, J, T, gamma, eta, sigma, ...) from ``[kdpp]``.
 
 Every mistake raises :class:`ConfigError` with one line that names the key; the command line turns it
 into exit code 2 without a traceback.
@@ -39,6 +42,35 @@ class RunConfig:
     #: run the whole learner in float64 (default; see README "Numerics": in float32 the whitened
     #: solve and the ALD test lose the accuracy the DPP recursion needs on CPU)
     x64: bool = True
+    #: devices the samples and trajectories are split over (1: no sharding; 0: every visible
+    #: device); ``kdpp.num_trajectories`` must be a multiple of it (see README "Many devices")
+    devices: int = 1
+
+
+#: the learners ``algo.name`` selects
+ALGORITHMS = ("kdpp", "klspi", "dpp", "lspi")
+
+
+@dataclasses.dataclass(frozen=True)
+class AlgoConfig:
+    """Which learner runs, and the settings of the baselines (unused by KDPP)."""
+
+    #: "kdpp" (Algorithm 1), or a baseline of Section IV: "klspi", "dpp" (linear, RBF grid), "lspi"
+    name: str = "kdpp"
+    #: RBFs per state dimension of the DPP/LSPI grid (the paper: 9)
+    state_centers: int = 9
+    #: RBFs per action-code dimension of the grid action features (the paper: 3)
+    action_centers: int = 3
+    #: "grid" (RBFs on the action codes), "onehot" (one indicator per action), "auto": grid for the
+    #: product action set, one-hot otherwise (:mod:`kdpp_jax.baselines.features`)
+    action_features: str = "auto"
+    #: LSPI/KLSPI: rounds of (greedy policy, LSTD-Q) on the stored samples per iteration
+    policy_iterations: int = 1
+    #: LSPI/KLSPI: the LSTD-Q regulariser lambda
+    ridge: float = 1e-4
+    #: DPP/LSPI: the largest estimated peak memory of the N x N dual system, in 10^9 bytes; above
+    #: it the run is reported intractable instead of started
+    max_dual_gb: float = 40.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,6 +78,7 @@ class Config:
     env: dict
     kdpp: LearnerConfig
     run: RunConfig
+    algo: AlgoConfig = AlgoConfig()
 
     @property
     def env_name(self) -> str:
@@ -57,10 +90,10 @@ class Config:
 
     def to_dict(self) -> dict:
         return {"env": dict(self.env), "kdpp": dataclasses.asdict(self.kdpp),
-                "run": dataclasses.asdict(self.run)}
+                "run": dataclasses.asdict(self.run), "algo": dataclasses.asdict(self.algo)}
 
 
-SECTIONS = ("env", "kdpp", "run")
+SECTIONS = ("env", "kdpp", "run", "algo")
 
 
 def _suggest(name: str, options) -> str:
@@ -107,11 +140,13 @@ def _dataclass_from(section: str, cls, table: dict):
 
 
 def _check_range(cfg: Config) -> None:
-    k, r = cfg.kdpp, cfg.run
+    k, r, a = cfg.kdpp, cfg.run, cfg.algo
+    sections = {"kdpp": k, "run": r, "algo": a}
 
     def need(cond, key, msg):
         if not cond:
-            raise ConfigError(f"{key} {msg}, got {getattr(k if key.startswith('kdpp') else r, key.split('.')[1])!r}")
+            section, name = key.split(".")
+            raise ConfigError(f"{key} {msg}, got {getattr(sections[section], name)!r}")
 
     need(0.0 < k.gamma < 1.0, "kdpp.gamma", "must lie in (0, 1)")
     need(k.eta > 0.0, "kdpp.eta", "must be > 0")
@@ -141,8 +176,22 @@ def _check_range(cfg: Config) -> None:
             "samples exceeds the 2^31 the sample store can index")
     need(r.seeds >= 1, "run.seeds", "must be >= 1")
     need(r.seed >= 0, "run.seed", "must be >= 0")
+    need(r.devices >= 0, "run.devices", "must be >= 0 (0: every visible device)")
+    if r.devices > 1 and k.num_trajectories % r.devices:
+        raise ConfigError(f"kdpp.num_trajectories = {k.num_trajectories} must be a multiple of "
+                          f"run.devices = {r.devices} (trajectories are split over the devices)")
     need(r.precision in ("highest", "high", "default"), "run.precision",
          "must be 'highest', 'high' or 'default'")
+    if a.name not in ALGORITHMS:
+        raise ConfigError(f"algo.name must be one of {', '.join(map(repr, ALGORITHMS))}, got "
+                          f"{a.name!r}{_suggest(a.name, ALGORITHMS)}")
+    need(2 <= a.state_centers <= 1000, "algo.state_centers", "must lie in [2, 1000]")
+    need(2 <= a.action_centers <= 1000, "algo.action_centers", "must lie in [2, 1000]")
+    need(a.action_features in ("auto", "grid", "onehot"), "algo.action_features",
+         "must be 'auto', 'grid' or 'onehot'")
+    need(1 <= a.policy_iterations <= 1000, "algo.policy_iterations", "must lie in [1, 1000]")
+    need(a.ridge > 0.0, "algo.ridge", "must be > 0")
+    need(a.max_dual_gb > 0.0, "algo.max_dual_gb", "must be > 0")
 
 
 def _check_env(env: dict) -> dict:
@@ -200,6 +249,7 @@ def config_from_dict(data: dict) -> Config:
         env=_check_env(dict(data.get("env", {}))),
         kdpp=_dataclass_from("kdpp", LearnerConfig, data.get("kdpp", {})),
         run=_dataclass_from("run", RunConfig, data.get("run", {})),
+        algo=_dataclass_from("algo", AlgoConfig, data.get("algo", {})),
     )
     _check_range(cfg)
     return cfg

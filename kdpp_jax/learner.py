@@ -29,15 +29,17 @@ from kdpp_jax.dpp import dpp_target
 from kdpp_jax.kernels import HIGHEST, KernelParams, action_gram, state_gram
 from kdpp_jax.preferences import action_weights, preferences_from_weights
 from kdpp_jax.regression import (
-    NormalEquations,
     add_normal_equations,
     normal_equations,
     relative_fit_residual,
     solve_dual_weights,
     zero_normal_equations,
 )
-from kdpp_jax.rollout import Transitions, greedy_policy, rollout, softmax_policy
+from kdpp_jax.rollout import Transitions, greedy_policy, rollout, rollout_from_keys, softmax_policy
 from kdpp_jax.samples import SampleStore, append_samples, empty_store
+
+#: the mesh axis that samples and trajectories are split over (see :class:`Learner`)
+DATA_AXIS = "data"
 
 
 class Hyperparameters(NamedTuple):
@@ -89,8 +91,13 @@ class LearnerConfig:
     @property
     def store_capacity(self) -> int:
         """T * I * J rounded up to whole chunks."""
+        return self.store_capacity_for(1)
+
+    def store_capacity_for(self, devices: int) -> int:
+        """T * I * J rounded up so that each of ``devices`` blocks holds whole chunks."""
         n = self.max_iterations * self.samples_per_iteration
-        return -(-n // self.chunk_size) * self.chunk_size
+        block = self.chunk_size * devices
+        return -(-n // block) * block
 
     def hyperparameters(self, dtype=jnp.float32, **overrides) -> Hyperparameters:
         values = {f: getattr(self, f) for f in HYPERPARAMETERS} | overrides
@@ -157,15 +164,39 @@ def dpp_normal_equations(
 
 
 class Learner:
-    """KDPP on one environment. Holds static structure only; all state is in :class:`LearnerState`."""
+    """KDPP on one environment. Holds static structure only; all state is in :class:`LearnerState`.
 
-    def __init__(self, env: Any, config: LearnerConfig, precision=HIGHEST, dtype=jnp.float32):
+    With ``mesh`` (a one-axis :class:`jax.sharding.Mesh` whose axis is named :data:`DATA_AXIS`,
+    e.g. ``data_mesh(k)``), the iteration runs over the mesh's k devices:
+
+    * the I exploration trajectories are split into k groups of I / k, one per device
+      (``shard_map``; trajectory i uses the same key as on one device);
+    * the sample store is laid out as k equal blocks, block d on device d; each iteration appends
+      the samples of device d's trajectories to block d, so samples never cross devices;
+    * each device streams its own block into the whitened normal equations, and one ``psum`` over
+      the mesh adds them (an M x M and an M-vector per device);
+    * the dictionary growth (sequential in sample order, on the I x J new samples), the M x M solve
+      and the test rollout run replicated on every device.
+
+    The result is the single-device one up to the order of floating-point sums (tested). Without a
+    mesh nothing of this is traced, so one device costs nothing extra.
+    """
+
+    def __init__(self, env: Any, config: LearnerConfig, precision=HIGHEST, dtype=jnp.float32,
+                 mesh=None):
         self.env = env
         self.config = config
         self.precision = precision
         self.dtype = jnp.dtype(dtype)
         self.action_codes = jnp.asarray(env.action_codes, self.dtype)
         self.state_dim = int(env.observation_size)
+        self.mesh = mesh
+        self.devices = 1 if mesh is None else int(mesh.devices.size)
+        if mesh is not None and tuple(mesh.axis_names) != (DATA_AXIS,):
+            raise ValueError(f"the mesh must have the one axis {DATA_AXIS!r}, got {mesh.axis_names}")
+        if config.num_trajectories % self.devices:
+            raise ValueError(f"num_trajectories = {config.num_trajectories} must be a multiple of "
+                             f"the {self.devices} devices it is split over")
         #: incremented each time ``iteration`` is traced (a retracing guard for tests)
         self.trace_count = 0
 
@@ -176,12 +207,76 @@ class Learner:
             dictionary=empty_dictionary(
                 c.dictionary_capacity, self.state_dim, self.action_codes.shape[1], self.dtype),
             alpha=jnp.zeros((c.dictionary_capacity,), self.dtype),
-            samples=empty_store(c.store_capacity, self.state_dim, self.dtype),
+            samples=empty_store(c.store_capacity_for(self.devices), self.state_dim, self.dtype),
             iteration=jnp.zeros((), jnp.int32),
             rejected_full=jnp.zeros((), jnp.int32),
             dropped_samples=jnp.zeros((), jnp.int32),
             hyper=c.hyperparameters(self.dtype, **hyper_overrides),
         )
+
+    # -- the pieces that differ on a mesh. ``self.mesh is None``: plain single-device code; else
+    # they run inside one ``shard_map`` over the whole iteration (see ``iteration``), so every
+    # collective is explicit and the partitioner never splits the sequential parts.
+
+    def _local_keys(self, keys):
+        """This device's share of the per-trajectory keys (all of them without a mesh)."""
+        if self.mesh is None:
+            return keys
+        share = keys.shape[0] // self.devices
+        start = jax.lax.axis_index(DATA_AXIS) * share
+        return jax.lax.dynamic_slice_in_dim(keys, start, share, axis=0)
+
+    def _gather(self, local: Transitions) -> Transitions:
+        """Every device's transitions concatenated in device order (identity without a mesh).
+
+        One packed ``all_gather`` rather than one per field: XLA's CPU runtime may start
+        independent collectives in a different order on each device and deadlock."""
+        if self.mesh is None:
+            return local
+        ds = local.obs.shape[1]
+        packed = jnp.concatenate([local.obs, local.next_obs, local.reward[:, None],
+                                  local.action[:, None].astype(self.dtype)], axis=1)
+        packed = jax.lax.all_gather(packed, DATA_AXIS, axis=0, tiled=True)
+        return Transitions(packed[:, :ds], packed[:, -1].astype(jnp.int32), packed[:, 2 * ds],
+                           packed[:, ds:2 * ds])
+
+    def _sum(self, tree):
+        """A sum over the mesh, one ``psum`` for the whole tree (identity without a mesh)."""
+        if self.mesh is None:
+            return tree
+        return jax.lax.psum(tree, DATA_AXIS)
+
+    def _local_store(self, store: SampleStore) -> SampleStore:
+        """This device's block of the store, with its own count (every block holds count / k)."""
+        return store._replace(count=store.count // self.devices)
+
+    def explore(self, d: Dictionary, alpha, params: KernelParams, eta, key) -> Transitions:
+        """Lines 3-6: this device's soft-max rollouts of J steps, flattened to ``(I_local * J, ...)``
+        in trajectory order (the order of Algorithm 1's loops)."""
+        c = self.config
+        keys = self._local_keys(jax.random.split(key, c.num_trajectories))
+        policy = softmax_policy(self.preferences_fn(d, alpha, params), eta)
+        tr = rollout_from_keys(self.env, policy, keys, c.steps_per_trajectory)[0]
+        flat = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), tr)
+        return Transitions(flat.obs.astype(self.dtype), flat.action, flat.reward.astype(self.dtype),
+                           flat.next_obs.astype(self.dtype))
+
+    def store_samples(self, store: SampleStore, local: Transitions):
+        """Appends this device's samples to its block; returns the store with the global count."""
+        new, dropped = append_samples(self._local_store(store), local)
+        # equal blocks and equal shares: every block fits or none does
+        b = local.obs.shape[0] * self.devices
+        fits = dropped == 0
+        count = store.count + jnp.where(fits, b, 0).astype(jnp.int32)
+        return new._replace(count=count), jnp.where(fits, 0, b).astype(jnp.int32)
+
+    def normal_equations(self, d: Dictionary, alpha, store: SampleStore, params, gamma, eta):
+        """:func:`dpp_normal_equations` over this device's block, summed over the mesh."""
+        eqs, finite, sq = dpp_normal_equations(
+            d, alpha, self._local_store(store), self.action_codes, params, gamma, eta,
+            self.config.chunk_size, self.precision)
+        eqs, bad, sq = self._sum((eqs, (~finite).astype(sq.dtype), sq))
+        return eqs, bad == 0, sq
 
     def preferences_fn(self, d: Dictionary, alpha, params: KernelParams):
         """A function ``states (N, ds) -> Psi (N, |A|)`` for fixed (dictionary, alpha)."""
@@ -197,8 +292,54 @@ class Learner:
         out = rollout(self.env, policy, key, 1, self.config.test_steps)
         return jax.tree_util.tree_map(lambda x: x[0], out)
 
+    def _on_mesh(self, f, state):
+        """Wraps ``f(state, key)`` in one ``shard_map`` over the mesh: the sample store split by
+        blocks, everything else replicated."""
+        data, rep = jax.sharding.PartitionSpec(DATA_AXIS), jax.sharding.PartitionSpec()
+        spec = jax.tree_util.tree_map(lambda _: rep, state)
+        spec = spec._replace(samples=SampleStore(data, data, data, data, rep))
+        # check_vma=False: env resets may ignore their key (invariant carries that turn varying)
+        return jax.shard_map(f, mesh=self.mesh, in_specs=(spec, rep), out_specs=(spec, rep),
+                             check_vma=False)
+
     def iteration(self, state: LearnerState, key: jax.Array):
         """One iteration of Algorithm 1; returns ``(new_state, metrics)`` (scalars)."""
+        if self.mesh is None:
+            return self._iteration(state, key)
+        return self._on_mesh(self._iteration, state)(state, key)
+
+    def place(self, states: LearnerState, batched: bool = True) -> LearnerState:
+        """Puts (a batch of) states where the sharded iteration keeps them: store blocks on
+        their devices, the rest replicated (unchanged without a mesh). Placing the first state so
+        saves a second compilation when the iteration's own output comes back in."""
+        if self.mesh is None:
+            return states
+        lead = (None,) if batched else ()
+        named = lambda *spec: jax.sharding.NamedSharding(  # noqa: E731
+            self.mesh, jax.sharding.PartitionSpec(*spec))
+        shardings = jax.tree_util.tree_map(lambda _: named(), states)
+        data = named(*lead, DATA_AXIS)
+        shardings = shardings._replace(samples=SampleStore(data, data, data, data, named()))
+        return jax.device_put(states, shardings)
+
+    def batched_iteration(self, states: LearnerState, keys: jax.Array, active: jax.Array):
+        """``iteration`` over a leading axis of independent learners (seeds, settings), in one
+        program; a learner with ``active`` false keeps its state (frozen after success).
+
+        Without a mesh the learners are vmapped. On a mesh they run one after another
+        (``lax.map``), each iteration spread over the devices: a mesh is for problems that
+        outgrow one device, and XLA's CPU runtime deadlocks on the collectives of a vmapped
+        ``shard_map`` with data-dependent loops (seen with jax 0.10)."""
+
+        def one(state, key, act):
+            new, metrics = self.iteration(state, key)
+            return jax.tree_util.tree_map(lambda n, o: jnp.where(act, n, o), new, state), metrics
+
+        if self.mesh is None:
+            return jax.vmap(one)(states, keys, active)
+        return jax.lax.map(lambda x: one(*x), (states, keys, active))
+
+    def _iteration(self, state: LearnerState, key: jax.Array):
         self.trace_count += 1
         c, h, prec = self.config, state.hyper, self.precision
         params = h.kernel
@@ -206,24 +347,20 @@ class Learner:
 
         # Lines 3-6: uniform at t = 0 (Psi_0 = 0 would give it too; explicit for clarity).
         eta_b = jnp.where(state.iteration == 0, 0.0, h.eta_explore)
-        policy = softmax_policy(self.preferences_fn(d, alpha, params), eta_b)
-        tr, _, _ = rollout(self.env, policy, key, c.num_trajectories, c.steps_per_trajectory)
-        flat = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), tr)
-        flat = Transitions(flat.obs.astype(self.dtype), flat.action, flat.reward.astype(self.dtype),
-                           flat.next_obs.astype(self.dtype))
+        local = self.explore(d, alpha, params, eta_b, key)
+        flat = self._gather(local)  # every sample of the iteration, in order
 
         # Lines 7-15: grow the dictionary in sample order.
         d, growth = grow_dictionary(
             d, flat.obs, self.action_codes[flat.action], jnp.ones(flat.action.shape, bool),
             params, h.tol, h.jitter, prec,
         )
-        samples, dropped = append_samples(state.samples, flat)
+        samples, dropped = self.store_samples(state.samples, local)
 
         # Lines 16-20, ``sweeps`` times.
         def sweep(_, carry):
             alpha, finite, ok, _, _, _ = carry
-            eqs, finite_i, sq = dpp_normal_equations(
-                d, alpha, samples, self.action_codes, params, h.gamma, h.eta, c.chunk_size, prec)
+            eqs, finite_i, sq = self.normal_equations(d, alpha, samples, params, h.gamma, h.eta)
             new_alpha, info = solve_dual_weights(d.chol, eqs, h.sigma)
             good = finite_i & info.ok & jnp.all(jnp.isfinite(new_alpha))
             residual = relative_fit_residual(d.chol, eqs, new_alpha, sq)
@@ -256,16 +393,18 @@ class Learner:
             "test_return": jnp.sum(rewards),
             "final_reward": rewards[-1],
             "success": self.env.success(final),
-            "dictionary_size": d.count,
-            "dictionary_added": growth.added,
-            "dictionary_full": d.count >= d.capacity,
+            # after a fault the previous dictionary is kept: report the one in the new state
+            "dictionary_size": new_state.dictionary.count,
+            "dictionary_added": jnp.where(good, growth.added, 0),
+            "dictionary_full": new_state.dictionary.count >= d.capacity,
             "dictionary_rejected_full": new_state.rejected_full,
             "samples": samples.count,
             "samples_dropped": new_state.dropped_samples,
             "targets_finite": targets_finite,
             "solve_ok": solve_ok,
             "state_kept": ~good,  # a fault: the previous state was kept
-            "explore_return": jnp.mean(jnp.sum(tr.reward, axis=1)),
+            # mean return of the exploration rollouts
+            "explore_return": jnp.sum(flat.reward) / c.num_trajectories,
             "target_rms": jnp.sqrt(target_sq / samples.count),
             "fit_residual": fit_residual,  # |K alpha - O Psi| / |O Psi| on the stored samples
             "solve_jitter": solve_jitter,
@@ -278,5 +417,18 @@ class Learner:
         return new_state, metrics
 
 
-def make_learner(env: Any, config: LearnerConfig, precision=HIGHEST, dtype=jnp.float32) -> Learner:
-    return Learner(env, config, precision, dtype)
+def data_mesh(devices: int | None = None):
+    """A one-axis mesh over the first ``devices`` visible devices (all if None), axis
+    :data:`DATA_AXIS`, for :class:`Learner`'s ``mesh``."""
+    import numpy as np
+
+    available = jax.devices()
+    k = len(available) if devices is None else int(devices)
+    if not 1 <= k <= len(available):
+        raise ValueError(f"asked for {k} devices, {len(available)} visible")
+    return jax.sharding.Mesh(np.array(available[:k]), (DATA_AXIS,))
+
+
+def make_learner(env: Any, config: LearnerConfig, precision=HIGHEST, dtype=jnp.float32,
+                 mesh=None) -> Learner:
+    return Learner(env, config, precision, dtype, mesh)

@@ -54,3 +54,16 @@ def action_preferences_direct(states, d: Dictionary, alpha, action_codes, params
     k = product_gram(s_rep, a_rep, d.states, d.actions, params, precision)
     psi = jnp.matmul(k, jnp.where(d.mask, alpha, 0.0), precision=precision)
     return psi.reshape(n, a)
+
+
+def action_preferences_streamed(states, d: Dictionary, alpha, action_codes, params, chunk: int,
+                                precision=HIGHEST):
+    """:func:`action_preferences` for a large batch, ``chunk`` states at a time (``lax.map``), so
+    memory is O(chunk x C + C x |A|) rather than O(N x C). ``N`` is padded to whole chunks."""
+    n = states.shape[0]
+    pad = -n % chunk
+    padded = jnp.concatenate([states, jnp.zeros((pad, states.shape[1]), states.dtype)])
+    w = action_weights(d, alpha, action_codes, params, precision)
+    out = jax.lax.map(lambda s: preferences_from_weights(s, d, w, params, precision),
+                      padded.reshape(-1, chunk, states.shape[1]))
+    return out.reshape(-1, out.shape[-1])[:n]

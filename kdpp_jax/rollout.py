@@ -32,6 +32,12 @@ def rollout(env: Any, policy: Policy, key: jax.Array, num_trajectories: int, num
       ``(num_trajectories, num_steps)`` arrays) and the final env states (leading axis
       ``num_trajectories``).
     """
+    return rollout_from_keys(env, policy, jax.random.split(key, num_trajectories), num_steps)
+
+
+def rollout_from_keys(env: Any, policy: Policy, keys: jax.Array, num_steps: int):
+    """:func:`rollout` with one PRNG key per trajectory, ``keys (I, 2)``: trajectory i depends on
+    ``keys[i]`` only, so the trajectories can be split across devices and give the same result."""
 
     def one_trajectory(key):
         reset_key, policy_key = jax.random.split(key)
@@ -45,7 +51,7 @@ def rollout(env: Any, policy: Policy, key: jax.Array, num_trajectories: int, num
             step, env.reset(reset_key), jax.random.split(policy_key, num_steps))
         return transitions, metrics, final
 
-    return jax.vmap(one_trajectory)(jax.random.split(key, num_trajectories))
+    return jax.vmap(one_trajectory)(keys)
 
 
 def softmax_policy(preferences_fn: Callable, eta) -> Policy:

@@ -1,26 +1,31 @@
 """``kdpp-train CONFIG [--seeds K] [--out DIR] [--set section.key=value ...]``, or
 ``kdpp-train [CONFIG] --resume DIR [--force]``.
 
-Runs KDPP (Algorithm 1) on the configured environment for K independent seeds, vmapped in one
-jitted program, until every seed meets the environment's success criterion in its greedy test
-rollout or ``kdpp.max_iterations`` is reached. A seed that has succeeded is frozen (its state stops
-changing), so its dictionary size is the one at success.
+Runs KDPP (Algorithm 1), or the baseline ``algo.name`` names (:mod:`kdpp_jax.baselines`), on the
+configured environment for K independent seeds, vmapped in one jitted program (one seed after
+another inside it for the DPP/LSPI baselines), until every seed meets the environment's success
+criterion in its greedy test rollout or ``kdpp.max_iterations`` is reached. A seed that has
+succeeded is frozen (its state stops changing), so its dictionary size is the one at success.
 
 Writes to DIR (default ``runs/<config name>``):
 
 * ``config.json``: the resolved configuration;
 * ``metrics.jsonl``: one line per (iteration, seed);
 * ``summary.json``: success rate, iterations to success per seed (null where not reached), dictionary
-  sizes, wall time, and whether any buffer filled;
+  sizes, wall time, whether any buffer filled, the algorithm and its feature count, peak memory;
+  for a baseline too large to run (:class:`kdpp_jax.baselines.Intractable`), ``"status":
+  "intractable"`` and the reason instead, with no metrics;
 * ``ckpt-NNNNN.npz``: the full learner state after NNNNN iterations, saved atomically after every
   iteration (the newest two are kept; :mod:`kdpp_jax.checkpoint`).
 
 ``--resume DIR`` continues from the newest good checkpoint in DIR (the config is DIR/config.json
 unless CONFIG is given; a CONFIG that differs from the checkpoint's is refused unless ``--force``),
-and gives the same metrics.jsonl and summary.json as an uninterrupted run (except wall times).
+and gives the same metrics.jsonl and summary.json as an uninterrupted run (except wall times and
+``peak_memory_bytes``, measurements of the processes).
 Ctrl-C stops after the iteration in progress, with its checkpoint saved.
 
-Exit codes: 0 on a completed run (whatever its success rate), 2 on a bad config or command line,
+Exit codes: 0 on a completed run (whatever its success rate) or an intractable baseline, 2 on a
+bad config or command line,
 130 when interrupted by Ctrl-C (SIGINT).
 """
 
@@ -52,20 +57,24 @@ def build_env(cfg: Config):
         raise ConfigError(f"env: {e}") from None
 
 
+def cpu_model() -> str:
+    """The host CPU's model name (``/proc/cpuinfo``), or ``platform.processor()``."""
+    cpu = platform.processor() or "cpu"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return cpu
+
+
 def device_description() -> str:
     import jax
 
     dev = jax.devices()[0]
     if dev.platform == "cpu":
-        cpu = platform.processor() or "cpu"
-        try:
-            for line in Path("/proc/cpuinfo").read_text().splitlines():
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-        except OSError:
-            pass
-        return f"cpu: {cpu} ({os.cpu_count()} cores)"
+        return f"cpu: {cpu_model()} ({os.cpu_count()} cores)"
     return f"{dev.platform}: {dev.device_kind}"
 
 
@@ -110,7 +119,8 @@ def _jsonable(x):
 def run_batched(learner, state, seed_keys, max_iterations: int, on_iteration=None,
                 start_iteration: int = 0, success_at=None, after_iteration=None):
     """Runs a batch of independent learners (leading axis B of ``state`` and ``seed_keys``) in one
-    vmapped, jitted program until each succeeds or ``max_iterations`` pass.
+    vmapped, jitted program until each succeeds or ``max_iterations`` pass (``jax.lax.map`` over
+    the seeds instead of ``vmap`` for a learner whose ``seed_batching`` is ``"map"``).
 
     A learner that has succeeded is frozen: its state stops changing. ``on_iteration(t, metrics,
     active, wall_s)`` is called after every iteration with host copies of the ``(B,)`` metrics,
@@ -129,7 +139,15 @@ def run_batched(learner, state, seed_keys, max_iterations: int, on_iteration=Non
         new = jax.tree_util.tree_map(lambda n, o: jnp.where(active, n, o), new, state)
         return new, metrics
 
-    step = jax.jit(jax.vmap(masked_iteration))
+    if getattr(learner, "seed_batching", "vmap") == "map":
+        # one seed after another inside the program: the DPP/LSPI baselines' N x N temporaries
+        # are GBs per seed, so vmapping B of them would need B times the memory
+        step = jax.jit(lambda s, k, a: jax.lax.map(lambda x: masked_iteration(*x), (s, k, a)))
+    elif hasattr(learner, "batched_iteration"):  # KDPP: vmapped, or over a mesh
+        step = jax.jit(learner.batched_iteration)
+        state = learner.place(state)
+    else:
+        step = jax.jit(jax.vmap(masked_iteration))
     b = seed_keys.shape[0]
     success_at = [None] * b if success_at is None else list(success_at)
     for t in range(start_iteration, max_iterations):
@@ -161,6 +179,10 @@ def stack_states(states):
 
 
 def build_learner(cfg: Config):
+    """The learner ``algo.name`` names: KDPP, or a baseline of :mod:`kdpp_jax.baselines`.
+
+    A baseline that cannot run on the environment raises :class:`ConfigError`; one whose system
+    would not fit ``algo.max_dual_gb`` raises :class:`kdpp_jax.baselines.Intractable`."""
     import jax
     import jax.numpy as jnp
 
@@ -170,7 +192,33 @@ def build_learner(cfg: Config):
 
     precision = getattr(jax.lax.Precision, PRECISIONS[cfg.run.precision])
     dtype = jnp.float64 if cfg.run.x64 else jnp.float32
-    return make_learner(build_env(cfg), cfg.kdpp, precision, dtype)
+    name = cfg.algo.name
+    if name == "kdpp":
+        return make_learner(build_env(cfg), cfg.kdpp, precision, dtype, mesh=build_mesh(cfg))
+    from kdpp_jax.baselines import make_baseline
+
+    if build_mesh(cfg) is not None:
+        raise ConfigError(f"algo.name = {name!r} runs on one device; set run.devices = 1")
+    try:
+        return make_baseline(name, build_env(cfg), cfg.kdpp, cfg.algo, precision, dtype)
+    except ValueError as e:
+        raise ConfigError(f"algo.name = {name!r}: {e}") from None
+
+
+def build_mesh(cfg: Config):
+    """The device mesh of ``run.devices`` (None for one device: no sharding is traced)."""
+    import jax
+
+    from kdpp_jax.learner import data_mesh
+
+    visible = len(jax.devices())
+    k = visible if cfg.run.devices == 0 else cfg.run.devices
+    if k > visible:
+        raise ConfigError(f"run.devices = {k} but only {visible} device(s) are visible")
+    if k > 1 and cfg.kdpp.num_trajectories % k:
+        raise ConfigError(f"kdpp.num_trajectories = {cfg.kdpp.num_trajectories} must be a "
+                          f"multiple of the {k} devices it is split over")
+    return data_mesh(k) if k > 1 else None
 
 
 class Interrupted(Exception):
@@ -240,9 +288,13 @@ def train(cfg: Config, out_dir: Path, label: str | None = "kdpp", quiet: bool = 
 def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoint_every) -> dict:
     import jax
 
+    from kdpp_jax.baselines import Intractable
     from kdpp_jax.checkpoint import list_checkpoints, load_latest_checkpoint, save_checkpoint
 
-    learner = build_learner(cfg)
+    try:
+        learner = build_learner(cfg)
+    except Intractable as e:
+        return _report_intractable(cfg, out_dir, label or out_dir.name, e, resume)
     k = cfg.run.seeds
     state = stack_states([learner.init()] * k)
     seed_keys = jax.random.split(jax.random.PRNGKey(cfg.run.seed), k)
@@ -252,6 +304,7 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
     final_reward = [None] * k
     test_return = [None] * k
     dict_size = [0] * k
+    dict_full = [False] * k
     successes = [False] * k
     warned = []
     faults = []
@@ -261,10 +314,17 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
         e = ck.extra
         final_reward, test_return = list(e["final_reward"]), list(e["test_return"])
         dict_size, successes = list(e["dictionary_size"]), list(e["successes"])
+        dict_full = list(e.get("dictionary_full",
+                               [int(x) >= cfg.kdpp.dictionary_capacity for x in dict_size]))
         prior_wall = float(e.get("wall_s", 0.0))
         if e.get("dictionary_full_warned"):
             warned.append(None)
         faults.extend(e.get("numerical_faults", []))
+        if int(e.get("devices", 1)) != int(getattr(learner, "devices", 1)):
+            raise ConfigError(
+                f"--resume: the checkpoint's sample store is laid out for {e.get('devices', 1)} "
+                f"device(s), this run uses {getattr(learner, 'devices', 1)}; even --force cannot "
+                "change that (resume with the same run.devices)")
         if label is None:
             label = e.get("label")
     if label is None:
@@ -288,6 +348,7 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
             row.update(seed=int(i), wall_s=wall)
             log.write(json.dumps(row) + "\n")
             final_reward[i], dict_size[i] = row["final_reward"], row["dictionary_size"]
+            dict_full[i] = bool(row["dictionary_full"])
             test_return[i] = row["test_return"]
             successes[i] = successes[i] or row["success"]
         log.flush()
@@ -322,9 +383,12 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
         extra = {
             "final_reward": final_reward, "test_return": test_return,
             "dictionary_size": [int(x) for x in dict_size],
+            "dictionary_full": [bool(x) for x in dict_full],
             "successes": [bool(x) for x in successes],
             "wall_s": prior_wall + time.perf_counter() - t_start,
             "dictionary_full_warned": bool(warned), "label": label, "numerical_faults": faults,
+            # the sample store's block layout depends on the device count (see Learner)
+            "devices": int(getattr(learner, "devices", 1)),
         }
         save_checkpoint(out_dir, state, t + 1, success_at, extra, config_dict)
         last_saved[0] = t + 1
@@ -346,19 +410,71 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
     summary = {
         "config": label,
         "env": cfg.env_name,
+        "algo": cfg.algo.name,
+        "status": "completed",
+        "feature_count": int(getattr(learner, "feature_count", cfg.kdpp.dictionary_capacity)),
         "seeds": k,
         "success_rate": sum(s is not None for s in success_at) / k,
         "iterations_to_success": success_at,
         "final_reward": final_reward,
         "test_return": test_return,
-        "dictionary_size": [int(c) for c in final.dictionary.count],
+        # per seed, from its last metrics (every learner reports these; see kdpp_jax.baselines)
+        "dictionary_size": [int(x) for x in dict_size],
         "iterations_run": iterations_run,
         "wall_s": wall_s,
         "wall_s_per_iteration": wall_s / iterations_run,
-        "dictionary_full": [bool(c >= cfg.kdpp.dictionary_capacity) for c in final.dictionary.count],
+        "dictionary_full": [bool(x) for x in dict_full],
         "dictionary_rejected_full": [int(x) for x in final.rejected_full],
         "samples_dropped": [int(x) for x in final.dropped_samples],
         "numerical_faults": faults,
+        "device": device_description(),
+        **peak_memory(),
+    }
+    _write_atomic(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def peak_memory() -> dict:
+    """``peak_memory_bytes`` of the run: the device's peak bytes in use where the backend reports
+    it (GPU; ``peak_memory_kind = "device"``), else the process's maximum resident set size
+    (``"host_rss"``)."""
+    import resource
+
+    import jax
+
+    try:
+        stats = jax.devices()[0].memory_stats() or {}
+    except Exception:  # backends without memory statistics
+        stats = {}
+    if "peak_bytes_in_use" in stats:
+        return {"peak_memory_bytes": int(stats["peak_bytes_in_use"]), "peak_memory_kind": "device"}
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux, bytes on macOS
+    return {"peak_memory_bytes": int(rss if sys.platform == "darwin" else rss * 1024),
+            "peak_memory_kind": "host_rss"}
+
+
+def _report_intractable(cfg: Config, out_dir: Path, label: str, error, resume: bool) -> dict:
+    """Writes config.json and a summary with ``status = "intractable"`` and the reason (no metrics
+    and no checkpoints: nothing ran); returns the summary."""
+    from kdpp_jax.checkpoint import list_checkpoints
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    _write_atomic(out_dir / "config.json", json.dumps(cfg.to_dict(), indent=2) + "\n")
+    if not resume:  # nothing of an older run in this directory may pass for this one's
+        for _, old in list_checkpoints(out_dir):
+            old.unlink()
+        (out_dir / "metrics.jsonl").unlink(missing_ok=True)
+    summary = {
+        "config": label,
+        "env": cfg.env_name,
+        "algo": cfg.algo.name,
+        "status": "intractable",
+        "reason": str(error),
+        "feature_count": int(error.feature_count),
+        "primal_bytes": int(error.primal_bytes),
+        "dual_size": int(error.dual_size),
+        "dual_bytes": int(error.dual_bytes),
+        "seeds": cfg.run.seeds,
         "device": device_description(),
     }
     _write_atomic(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
@@ -403,9 +519,9 @@ def _config_from_run_dir(run_dir: Path, overrides) -> Config:
         raise ConfigError(f"{path}: not a config")
     for text in overrides:
         section, key, value = parse_override(text)
-        if section not in data:
+        if section not in data and section != "algo":  # [algo] is absent from older run dirs
             raise ConfigError(f"unknown section [{section}] in --set {text!r}")
-        data[section][key] = value
+        data.setdefault(section, {})[key] = value
     return config_from_dict(data)
 
 
@@ -446,6 +562,9 @@ def main(argv=None) -> int:
               f"kdpp-train --resume {out}", file=sys.stderr, flush=True)
         return 130
     label = summary["config"]
+    if summary.get("status") == "intractable":
+        print(f"{label}: intractable: {summary['reason']}")
+        return 0
     its = [s for s in summary["iterations_to_success"] if s is not None]
     print(
         f"{label}: success {len(its)}/{summary['seeds']}"

@@ -169,6 +169,7 @@ def rows(out_dir):
 def summary(out_dir):
     s = json.loads((out_dir / "summary.json").read_text())
     s.pop("wall_s"), s.pop("wall_s_per_iteration")
+    s.pop("peak_memory_bytes")  # a measurement of the process, not of the run
     return s
 
 

@@ -54,3 +54,14 @@ def test_padding_capacity_does_not_change_preferences(x64, rng):
     states = rng.uniform(-1, 1, size=(5, 3))
     np.testing.assert_allclose(action_preferences(states, d1, alpha1, codes, PARAMS),
                                action_preferences(states, big, alpha_big, codes, PARAMS), rtol=1e-12)
+
+
+def test_streamed_equals_factored(x64, rng):
+    from kdpp_jax.preferences import action_preferences_streamed
+
+    d, alpha, codes = setup(rng)
+    states = rng.uniform(-1, 1, size=(23, 3))  # not a multiple of the chunk: padded
+    full = action_preferences(states, d, alpha, codes, PARAMS)
+    streamed = action_preferences_streamed(states, d, alpha, codes, PARAMS, chunk=5)
+    assert streamed.shape == (23, 9)
+    np.testing.assert_allclose(streamed, full, rtol=1e-13, atol=1e-13)

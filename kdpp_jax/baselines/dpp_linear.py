@@ -1,0 +1,357 @@
+"""DPP with linear function approximation on the RBF grid features (paper Eqs. 8-10), solved in the
+N x N dual (Eq. 13), as a learner with the interface of :class:`kdpp_jax.learner.Learner`.
+
+Primal problem (Eqs. 8, 10): with Phi the ``(N, F)`` grid features of the N stored samples and y the
+DPP targets O Psi_t (Eq. 9),
+
+    theta = argmin |Phi theta - y|^2 + sigma^2 |theta|^2 = (Phi^T Phi + sigma^2 I)^-1 Phi^T y.
+
+By the push-through (Woodbury) identity of Eq. 13, ``(Phi^T Phi + sigma^2 I)^-1 Phi^T =
+Phi^T (Phi Phi^T + sigma^2 I)^-1``, so ``theta = Phi^T c`` with the dual weights
+
+    c = (K + sigma^2 I)^-1 y,      K = Phi Phi^T,  K_nm = k(x_n, x_m)  (:mod:`.features`),
+
+and ``Psi(x) = phi(x)^T theta = sum_n c_n k(x, x_n)`` over ALL stored samples. The F x F primal
+system (531441^2 entries at 4 DOF, 2.3 TB in float64) is never formed; the dual one is N x N with N
+the padded store capacity (T x I x J rounded up to whole chunks).
+
+One iteration (t = ``state.iteration``), exactly KDPP's loop with the grid kernel in place of the
+dictionary:
+
+1. I rollouts of J steps, uniform at t = 0, else the soft-max policy of Eq. 20 with ``eta_explore``
+   on Psi_t (:func:`collect_samples`, the same sampling stream as KDPP);
+2. the samples join the store (their c is 0, so Psi_t is unchanged);
+3. DPP targets y (Eq. 9, the Boltzmann operator with ``eta``) for every stored sample under the
+   current c, K built ``chunk_size`` rows at a time (:func:`dpp_dual_system`), then the ridge solve
+   by Cholesky (:func:`ridge_dual_solve`, with the jitter escalation of KDPP's solve); ``sweeps``
+   times, as KDPP;
+4. a greedy test rollout.
+
+The padded rows and columns of the system are the identity and their targets 0, so c = 0 there. A
+non-finite target or a failed solve keeps the whole previous state (as KDPP).
+
+``seed_batching = "map"``: the N x N temporaries are GBs per seed on the real configs, so seeds run
+one after another inside one program (``jax.lax.map``), never vmapped side by side.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax.scipy.linalg import cho_solve
+
+from kdpp_jax.baselines.features import (
+    action_rbf_grid,
+    action_table_gram,
+    check_dual_tractable,
+    dual_action_weights,
+    dual_preferences,
+    grid_feature_count,
+    resolve_action_features,
+    state_rbf_grid,
+    store_state_kernel,
+)
+from kdpp_jax.dpp import dpp_target
+from kdpp_jax.kernels import HIGHEST
+from kdpp_jax.learner import Hyperparameters, LearnerConfig
+from kdpp_jax.regression import SolveInfo, cholesky_with_jitter
+from kdpp_jax.rollout import Transitions, greedy_policy, rollout, softmax_policy
+from kdpp_jax.samples import SampleStore, append_samples, empty_store
+
+
+class DualState(NamedTuple):
+    """State of a dual grid-feature learner (DPP, LSPI)."""
+
+    weights: jax.Array  # (N,) dual weights c over the sample store, 0 on padding
+    samples: SampleStore
+    iteration: jax.Array  # () int32, t of the next iteration
+    rejected_full: jax.Array  # () int32, always 0 (the dual basis refuses nothing the store keeps)
+    dropped_samples: jax.Array  # () int32, transitions refused by a full sample store, cumulative
+    hyper: Hyperparameters
+
+
+# ---------------------------------------------------------------------------------------------
+# Pieces shared by every baseline learner
+
+
+def store_chunk(store: SampleStore, i, chunk_size: int):
+    """Rows ``[i * chunk, (i + 1) * chunk)`` of the store: ``(obs, action, reward, next_obs,
+    valid)``, each with leading dimension ``chunk_size``; ``valid`` marks stored rows."""
+
+    def sl(x):
+        return jax.lax.dynamic_slice_in_dim(x, i * chunk_size, chunk_size, axis=0)
+
+    valid = i * chunk_size + jnp.arange(chunk_size) < store.count
+    return sl(store.obs), sl(store.action), sl(store.reward), sl(store.next_obs), valid
+
+
+def filled_chunks(store: SampleStore, chunk_size: int) -> jax.Array:
+    """Number of chunks that hold samples, ``ceil(count / chunk)``; checks the capacity."""
+    if store.capacity % chunk_size:
+        raise ValueError(f"store capacity {store.capacity} is not a multiple of chunk {chunk_size}")
+    return (store.count + chunk_size - 1) // chunk_size
+
+
+def collect_samples(env, preferences_fn: Callable, key, iteration, eta_explore,
+                    num_trajectories: int, steps: int, dtype):
+    """Lines 3-6 of Algorithm 1 for any value function: uniform at t = 0, else the soft-max policy
+    of Eq. 20 with ``eta_explore``. The same calls as KDPP, so t = 0 gives KDPP's samples.
+
+    Returns ``(transitions (I, J, ...), flat transitions (I * J, ...) in dtype)``."""
+    eta_b = jnp.where(iteration == 0, 0.0, eta_explore)
+    policy = softmax_policy(preferences_fn, eta_b)
+    tr, _, _ = rollout(env, policy, key, num_trajectories, steps)
+    flat = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), tr)
+    flat = Transitions(flat.obs.astype(dtype), flat.action, flat.reward.astype(dtype),
+                       flat.next_obs.astype(dtype))
+    return tr, flat
+
+
+def greedy_test_rollout(env, preferences_fn: Callable, steps: int):
+    """Greedy test rollout from the env's reset: ``(transitions, step metrics, final state)``."""
+    key = jax.random.PRNGKey(0)  # the greedy policy and the paper's resets are deterministic
+    out = rollout(env, greedy_policy(preferences_fn), key, 1, steps)
+    return jax.tree_util.tree_map(lambda x: x[0], out)
+
+
+def samples_finite(flat: Transitions) -> jax.Array:
+    return (jnp.all(jnp.isfinite(flat.obs)) & jnp.all(jnp.isfinite(flat.reward))
+            & jnp.all(jnp.isfinite(flat.next_obs)))
+
+
+def keep_state_on_fault(new_state, state, good):
+    """The new state if ``good``, else the previous one whole (with the iteration counted)."""
+    old = state._replace(iteration=state.iteration + 1)
+    return jax.tree_util.tree_map(lambda n, o: jnp.where(good, n, o), new_state, old)
+
+
+def iteration_metrics(env, state, new_state, good, tr, test, test_metrics, final, samples, *,
+                      dictionary_size, dictionary_added, dictionary_full, targets_finite, solve_ok,
+                      target_sq, fit_residual, solve_jitter) -> dict:
+    """The metrics dict of :meth:`kdpp_jax.learner.Learner.iteration`, key for key."""
+    rewards = test.reward
+    metrics = {
+        "iteration": state.iteration,
+        "test_return": jnp.sum(rewards),
+        "final_reward": rewards[-1],
+        "success": env.success(final),
+        "dictionary_size": jnp.asarray(dictionary_size, jnp.int32),
+        "dictionary_added": jnp.asarray(dictionary_added, jnp.int32),
+        "dictionary_full": jnp.asarray(dictionary_full, bool),
+        "dictionary_rejected_full": new_state.rejected_full,
+        "samples": samples.count,
+        "samples_dropped": new_state.dropped_samples,
+        "targets_finite": targets_finite,
+        "solve_ok": solve_ok,
+        "state_kept": ~good,
+        "explore_return": jnp.mean(jnp.sum(tr.reward, axis=1)),
+        "target_rms": jnp.sqrt(target_sq / samples.count),
+        "fit_residual": fit_residual,
+        "solve_jitter": solve_jitter,
+    }
+    metrics.update({f"test_{k}": v for k, v in final.metrics.items()})
+    metrics["trace_reward"] = rewards
+    metrics["trace_obs"] = test.next_obs
+    metrics.update({f"trace_{k}": v for k, v in test_metrics.items()})
+    return metrics
+
+
+# ---------------------------------------------------------------------------------------------
+# The DPP pieces
+
+
+def dpp_dual_system(store: SampleStore, c, state_kernel: Callable, action_table, gamma, eta, sigma,
+                    chunk_size: int, precision=HIGHEST):
+    """DPP targets (Eq. 9) under the dual weights ``c`` and the ridge system of Eq. 13.
+
+    Built ``chunk_size`` rows at a time over the chunks that hold samples.
+
+    Args:
+      store: the padded sample store, capacity N (a multiple of ``chunk_size``); also the basis.
+      c: ``(N,)`` dual weights of Psi_t (0 on padding and on samples not yet fitted).
+      state_kernel: ``states (n, ds) -> (n, N)`` kernel against the store's states.
+      action_table: ``(|A|, |A|)`` action factor K_A.
+      gamma, eta, sigma: discount, operator inverse temperature, ridge (sigma^2 on the diagonal).
+    Returns:
+      ``system (N, N)``: ``K + sigma^2 I`` on stored rows and columns, identity on padding;
+      ``y (N,)``: targets, 0 on padding; whether every target is finite.
+    """
+    n = store.capacity
+    mask = store.mask
+    w = dual_action_weights(c, store.action, action_table, mask)  # (A, N)
+    num_chunks = filled_chunks(store, chunk_size)
+
+    def body(carry):
+        i, system, y, finite = carry
+        obs, act, rew, nxt, valid = store_chunk(store, i, chunk_size)
+        ks = state_kernel(obs)  # (c, N)
+        psi_s = jnp.matmul(ks, w.T, precision=precision)  # (c, A)
+        psi_next = dual_preferences(state_kernel, nxt, w, precision)  # (c, A)
+        psi_sa = jnp.take_along_axis(psi_s, act[:, None], axis=1)[:, 0]
+        y_i = jnp.where(valid, dpp_target(psi_sa, psi_s, psi_next, rew, gamma, eta), 0.0)
+        block = jnp.where(valid[:, None] & mask[None, :],
+                          ks * action_table[act][:, store.action], 0.0)  # (c, N) rows of K
+        system = jax.lax.dynamic_update_slice_in_dim(system, block, i * chunk_size, axis=0)
+        y = jax.lax.dynamic_update_slice_in_dim(y, y_i, i * chunk_size, axis=0)
+        return i + 1, system, y, finite & jnp.all(jnp.isfinite(y_i))
+
+    init = (jnp.zeros((), jnp.int32), jnp.zeros((n, n), c.dtype), jnp.zeros((n,), c.dtype),
+            jnp.array(True))
+    _, system, y, finite = jax.lax.while_loop(lambda s: s[0] < num_chunks, body, init)
+    diag = jnp.arange(n)
+    system = system.at[diag, diag].add(jnp.where(mask, jnp.square(sigma), 1.0).astype(c.dtype))
+    return system, y, finite
+
+
+def ridge_dual_solve(system, y) -> tuple[jax.Array, SolveInfo]:
+    """``c = system^-1 y`` for the SPD ridge system, by Cholesky with jitter escalation."""
+    chol, info = cholesky_with_jitter(system)
+    return cho_solve((chol, True), y), info
+
+
+def dual_kernel_matvec(store: SampleStore, c, state_kernel: Callable, action_table, chunk_size: int,
+                       precision=HIGHEST) -> jax.Array:
+    """``K c`` on the stored samples (the fitted values), 0 on padding, ``(N,)``; K is rebuilt
+    chunk by chunk, never held whole."""
+    mask = store.mask
+    cm = jnp.where(mask, c, 0.0)
+    num_chunks = filled_chunks(store, chunk_size)
+
+    def body(carry):
+        i, out = carry
+        obs, act, _, _, valid = store_chunk(store, i, chunk_size)
+        block = state_kernel(obs) * action_table[act][:, store.action]
+        v = jnp.where(valid, jnp.matmul(block, cm, precision=precision), 0.0)
+        return i + 1, jax.lax.dynamic_update_slice_in_dim(out, v, i * chunk_size, axis=0)
+
+    _, out = jax.lax.while_loop(lambda s: s[0] < num_chunks, body,
+                                (jnp.zeros((), jnp.int32), jnp.zeros_like(cm)))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Learners
+
+
+class DualGridLearner:
+    """Static structure shared by the dual grid-feature learners (DPP, LSPI): the RBF grid, the
+    action table, the feature count and the memory check. Subclasses define ``iteration``."""
+
+    name = "dual"
+    #: seeds run one after another in one program (the N x N temporaries are GBs per seed)
+    seed_batching = "map"
+
+    def __init__(self, env: Any, config: LearnerConfig, algo, precision=HIGHEST,
+                 dtype=jnp.float32):
+        self.env = env
+        self.config = config
+        self.algo = algo
+        self.precision = precision
+        self.dtype = jnp.dtype(dtype)
+        self.action_codes = jnp.asarray(env.action_codes, self.dtype)
+        self.state_dim = int(env.observation_size)
+        num_actions, action_dim = self.action_codes.shape
+        self.action_features = resolve_action_features(algo.action_features, num_actions,
+                                                       action_dim)
+        self.state_grid = state_rbf_grid(env, algo.state_centers, self.dtype)
+        self.action_grid = (action_rbf_grid(self.action_codes, algo.action_centers, self.dtype)
+                            if self.action_features == "grid" else None)
+        #: primal features F (a Python int), e.g. 9^4 x 3^4 = 531441 for the 4-DOF arm
+        self.feature_count = grid_feature_count(self.state_dim, action_dim, num_actions,
+                                                algo.state_centers, algo.action_centers,
+                                                self.action_features)
+        #: estimated peak bytes of one iteration; construction raises Intractable above max_dual_gb
+        self.peak_bytes_estimate = check_dual_tractable(
+            self.name, self.feature_count, config.store_capacity, config.chunk_size,
+            self.dtype.itemsize, algo.max_dual_gb)
+        self.action_table = action_table_gram(self.action_codes, self.action_features,
+                                              self.action_grid, precision)  # (A, A)
+        #: incremented each time ``iteration`` is traced (a retracing guard for tests)
+        self.trace_count = 0
+
+    def init(self, **hyper_overrides) -> DualState:
+        """The state before iteration 0; keyword arguments override hyperparameters."""
+        c = self.config
+        n = c.store_capacity
+        return DualState(
+            weights=jnp.zeros((n,), self.dtype),
+            samples=empty_store(n, self.state_dim, self.dtype),
+            iteration=jnp.zeros((), jnp.int32),
+            rejected_full=jnp.zeros((), jnp.int32),
+            dropped_samples=jnp.zeros((), jnp.int32),
+            hyper=c.hyperparameters(self.dtype, **hyper_overrides),
+        )
+
+    def state_kernel(self, store: SampleStore) -> Callable:
+        """``states (n, ds) -> (n, N)`` grid state kernel against the store's states."""
+        return store_state_kernel(store.obs, self.state_grid, self.precision)
+
+    def preferences_fn(self, store: SampleStore, weights, state_kernel: Callable | None = None):
+        """``states (n, ds) -> (n, |A|)``: ``sum_m c_m k([s, a], x_m)`` for every action."""
+        kernel = self.state_kernel(store) if state_kernel is None else state_kernel
+        w = dual_action_weights(weights, store.action, self.action_table, store.mask)
+        return lambda s: dual_preferences(kernel, s, w, self.precision)
+
+    def _explore(self, state, key):
+        c, h = self.config, state.hyper
+        prefs = self.preferences_fn(state.samples, state.weights)
+        tr, flat = collect_samples(self.env, prefs, key, state.iteration, h.eta_explore,
+                                   c.num_trajectories, c.steps_per_trajectory, self.dtype)
+        samples, dropped = append_samples(state.samples, flat)
+        return tr, flat, samples, dropped
+
+
+class DppLinearLearner(DualGridLearner):
+    """DPP with linear function approximation on the RBF grid (Eqs. 8-10), in the dual (Eq. 13).
+
+    See the module docstring. ``sigma`` (from ``state.hyper``) is the ridge: sigma^2 on the
+    diagonal, the paper's sigma = 0.01 as in KDPP. ``state_length_scale``, ``action_length_scale``
+    and ``tol`` are unused (the grid fixes the features)."""
+
+    name = "dpp"
+
+    def iteration(self, state: DualState, key: jax.Array):
+        """One DPP iteration; returns ``(new_state, metrics)`` with KDPP's metric keys.
+
+        ``fit_residual`` is ``|K c - y| / |y|`` on the stored samples (K c rebuilt by chunks)."""
+        self.trace_count += 1
+        c, h, prec = self.config, state.hyper, self.precision
+        tr, flat, samples, dropped = self._explore(state, key)
+        kernel = self.state_kernel(samples)
+
+        def sweep(_, carry):
+            weights, finite, ok, _, _, _ = carry
+            system, y, finite_i = dpp_dual_system(samples, weights, kernel, self.action_table,
+                                                  h.gamma, h.eta, h.sigma, c.chunk_size, prec)
+            new_weights, info = ridge_dual_solve(system, y)
+            good = finite_i & info.ok & jnp.all(jnp.isfinite(new_weights))
+            fitted = dual_kernel_matvec(samples, new_weights, kernel, self.action_table,
+                                        c.chunk_size, prec)
+            sq = jnp.sum(y * y)
+            residual = jnp.sqrt(jnp.sum(jnp.square(fitted - y))
+                                / jnp.maximum(sq, jnp.finfo(self.dtype).tiny))
+            return (jnp.where(good, new_weights, weights), finite & finite_i, ok & good, sq,
+                    residual, info.jitter)
+
+        zero = jnp.zeros((), self.dtype)
+        weights, targets_finite, solve_ok, target_sq, fit_residual, jitter = jax.lax.fori_loop(
+            0, c.sweeps, sweep,
+            (state.weights, jnp.array(True), jnp.array(True), zero, zero, zero))
+
+        test, test_metrics, final = greedy_test_rollout(
+            self.env, self.preferences_fn(samples, weights, kernel), c.test_steps)
+        new_state = DualState(weights, samples, state.iteration + 1, state.rejected_full,
+                              state.dropped_samples + dropped, h)
+        good = targets_finite & solve_ok & samples_finite(flat)
+        new_state = keep_state_on_fault(new_state, state, good)
+        metrics = iteration_metrics(
+            self.env, state, new_state, good, tr, test, test_metrics, final, samples,
+            dictionary_size=samples.count,  # the dual basis: every stored sample
+            dictionary_added=samples.count - state.samples.count,
+            dictionary_full=False,  # never refuses a sample the store keeps (see samples_dropped)
+            targets_finite=targets_finite, solve_ok=solve_ok, target_sq=target_sq,
+            fit_residual=fit_residual, solve_jitter=jitter)
+        return new_state, metrics

@@ -1,0 +1,394 @@
+"""Least-squares policy iteration baselines: LSPI (Lagoudakis & Parr 2003) on the RBF grid features
+in the dual, and KLSPI (Xu, Hu & Lu 2007) on the kernel features of an ALD dictionary.
+
+**LSTD-Q.** For a policy pi and samples (x_n = [s_n, a_n], r_n, s'_n), regularised LSTD-Q finds the
+weights w of Q(x) = phi(x)^T w from
+
+    (Phi^T (Phi - gamma Phi'_pi) + lambda I) w = Phi^T r,                        (primal, F x F)
+
+with Phi the ``(N, F)`` features of the samples and Phi'_pi those of (s'_n, pi(s'_n)).
+
+**Dual LSTD-Q** (LSPI on the grid, whose F = 531441 at 4 DOF). Let K = Phi Phi^T and
+K'_pi = Phi'_pi Phi^T, i.e. ``K_nm = k(x_n, x_m)`` and ``K'_nm = k((s'_n, pi(s'_n)), x_m)``. If
+
+    (K - gamma K'_pi + lambda I) c = r                                            (dual, N x N)
+
+then w = Phi^T c solves the primal system. Substituting w = Phi^T c, and A_pi = Phi - gamma Phi'_pi:
+
+    (Phi^T A_pi + lambda I) Phi^T c = Phi^T (A_pi Phi^T + lambda I) c
+                                    = Phi^T (K - gamma K'_pi + lambda I) c = Phi^T r.
+
+Conversely ``A_pi Phi^T`` (N x N, = K - gamma K'_pi) and ``Phi^T A_pi`` (F x F) have the same
+non-zero eigenvalues (AB and BA), so the spectra of the dual and primal matrices differ only by
+copies of lambda: the dual one is non-singular whenever the primal one is, whose solution is then
+unique, hence equal to Phi^T c. So ``Q(x) = sum_n c_n k(x, x_n)``. The system is not symmetric: it
+is solved by LU (``jnp.linalg.solve``); padded rows and columns are the identity with r = 0, so
+c = 0 there.
+
+**KLSPI** uses the kernel features k_M(x) of an ALD dictionary built with exactly KDPP's kernel and
+code (:func:`kdpp_jax.dictionary.grow_dictionary`, the product Gaussian kernel, ``tol``), and solves
+the primal M x M LSTD-Q accumulated over chunks of the store, in KDPP's whitened form: with the
+dictionary factor K_MM = L L^T, ``P = L^-1 K_MN`` and ``P'_pi = L^-1 K_M(x'_pi)``,
+
+    (P (P - gamma P'_pi)^T + lambda I) beta = P r,     w = L^-T beta,    Q(x) = k_M(x)^T w,
+
+i.e. LSTD-Q on the whitened features z(x) = L^-1 k_M(x), regularised on beta. At gamma = 0 this is
+KDPP's subset-of-regressors regression (:mod:`kdpp_jax.regression`) with sigma^2 = lambda. Padded
+dictionary slots have zero rows of P, so beta = w = 0 there.
+
+**Policy iteration.** Each learner iteration collects I x J samples like KDPP (uniform at t = 0,
+else the soft-max of Eq. 20 on Q with the same ``eta_explore``; decision: the paper gives no
+exploration for LSPI, and using KDPP's keeps the comparison about the value update alone), stores
+them (every sample is reused, as in KDPP), then repeats ``policy_iterations`` times: pi = greedy
+w.r.t. the current Q on every s'_n, LSTD-Q for the new weights. ``policy_iterations = 1`` (the
+default) gives one policy improvement per batch of samples, as many value updates per iteration as
+KDPP makes; larger values iterate LSPI towards its fixed point on the stored samples. lambda is
+``algo.ridge`` (default 1e-4, the paper's sigma^2 in KDPP), a static setting (not in ``hyper``).
+
+``fit_residual`` of these learners is the relative Bellman-optimality residual of the new Q on the
+stored samples, ``|Q(x_n) - r_n - gamma max_a Q(s'_n, a)| / |r + gamma max_a Q(s', a)|`` (0 at the
+fixed point of LSPI with exact features and lambda -> 0), and ``target_rms`` the rms of those
+backed-up targets. ``targets_finite`` and ``solve_ok`` say that every LSTD-Q solution was finite
+(``solve_ok`` also that its system was); ``solve_jitter`` is 0 (LU has none).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax.scipy.linalg import solve_triangular
+
+from kdpp_jax.baselines.dpp_linear import (
+    DualGridLearner,
+    DualState,
+    collect_samples,
+    filled_chunks,
+    greedy_test_rollout,
+    iteration_metrics,
+    keep_state_on_fault,
+    samples_finite,
+    store_chunk,
+)
+from kdpp_jax.baselines.features import dual_action_weights, dual_preferences
+from kdpp_jax.dictionary import Dictionary, dictionary_kernel, empty_dictionary, grow_dictionary
+from kdpp_jax.kernels import HIGHEST, KernelParams
+from kdpp_jax.learner import Hyperparameters, LearnerConfig
+from kdpp_jax.preferences import action_weights, preferences_from_weights
+from kdpp_jax.samples import SampleStore, append_samples, empty_store
+
+# ---------------------------------------------------------------------------------------------
+# Dual LSTD-Q (LSPI on the grid features)
+
+
+def dual_greedy_actions(state_kernel: Callable, store: SampleStore, c, action_table,
+                        precision=HIGHEST) -> Callable:
+    """``states (n, ds) -> (n,)`` int32, the greedy policy of ``Q = sum_m c_m k(., x_m)``."""
+    w = dual_action_weights(c, store.action, action_table, store.mask)
+    return lambda s: jnp.argmax(dual_preferences(state_kernel, s, w, precision), axis=-1).astype(
+        jnp.int32)
+
+
+def lstdq_dual_system(store: SampleStore, state_kernel: Callable, action_table,
+                      next_action_fn: Callable, gamma, ridge, chunk_size: int, precision=HIGHEST):
+    """The dual LSTD-Q system ``K - gamma K'_pi + lambda I`` and its right-hand side r.
+
+    Built ``chunk_size`` rows at a time: row n of K'_pi needs only pi(s'_n).
+
+    Args:
+      store: the padded sample store, capacity N (a multiple of ``chunk_size``); also the basis.
+      state_kernel: ``states (n, ds) -> (n, N)`` kernel against the store's states.
+      action_table: ``(|A|, |A|)`` action factor K_A.
+      next_action_fn: ``states (n, ds) -> (n,)`` int32, the policy pi evaluated.
+      gamma, ridge: discount and lambda.
+    Returns:
+      ``system (N, N)`` (identity on padded rows and columns), ``rhs (N,)`` (rewards, 0 on padding)
+      and whether both are finite.
+    """
+    n = store.capacity
+    mask = store.mask
+    num_chunks = filled_chunks(store, chunk_size)
+
+    def body(carry):
+        i, system, finite = carry
+        obs, act, _, nxt, valid = store_chunk(store, i, chunk_size)
+        pi_next = next_action_fn(nxt)  # (c,)
+        k = state_kernel(obs) * action_table[act][:, store.action]  # (c, N) rows of K
+        k_next = state_kernel(nxt) * action_table[pi_next][:, store.action]  # rows of K'_pi
+        block = jnp.where(valid[:, None] & mask[None, :], k - gamma * k_next, 0.0)
+        system = jax.lax.dynamic_update_slice_in_dim(system, block, i * chunk_size, axis=0)
+        return i + 1, system, finite & jnp.all(jnp.isfinite(block))
+
+    dtype = store.reward.dtype
+    init = (jnp.zeros((), jnp.int32), jnp.zeros((n, n), dtype), jnp.array(True))
+    _, system, finite = jax.lax.while_loop(lambda s: s[0] < num_chunks, body, init)
+    diag = jnp.arange(n)
+    system = system.at[diag, diag].add(jnp.where(mask, ridge, 1.0).astype(dtype))
+    rhs = jnp.where(mask, store.reward, 0.0)
+    return system, rhs, finite & jnp.all(jnp.isfinite(rhs))
+
+
+def lstdq_dual_solve(system, rhs) -> jax.Array:
+    """Dual LSTD-Q weights ``c = system^-1 r`` (LU; the system is not symmetric), ``(N,)``."""
+    return jnp.linalg.solve(system, rhs)
+
+
+def lspi_dual_policy_iteration(store: SampleStore, c, state_kernel: Callable, action_table, gamma,
+                               ridge, iterations: int, chunk_size: int, precision=HIGHEST):
+    """``iterations`` rounds of: pi = greedy w.r.t. Q_c, c = dual LSTD-Q of pi.
+
+    A non-finite solution stops the update (c stays at the last finite one). Returns
+    ``(c, all solutions finite, all systems finite)``."""
+
+    def one_round(_, carry):
+        c, ok, system_ok = carry
+        pi = dual_greedy_actions(state_kernel, store, c, action_table, precision)
+        system, rhs, finite = lstdq_dual_system(store, state_kernel, action_table, pi, gamma, ridge,
+                                                chunk_size, precision)
+        new_c = lstdq_dual_solve(system, rhs)
+        good = finite & jnp.all(jnp.isfinite(new_c))
+        return jnp.where(good, new_c, c), ok & jnp.all(jnp.isfinite(new_c)), system_ok & finite
+
+    return jax.lax.fori_loop(0, iterations, one_round, (c, jnp.array(True), jnp.array(True)))
+
+
+def bellman_residual_sums(store: SampleStore, q_fn: Callable, gamma, chunk_size: int, dtype):
+    """Sums over stored samples of ``b_n^2`` and ``(Q(x_n) - b_n)^2`` with the backed-up target
+    ``b_n = r_n + gamma max_a Q(s'_n, a)``; ``q_fn(states (n, ds)) -> (n, |A|)`` (chunked)."""
+    num_chunks = filled_chunks(store, chunk_size)
+
+    def body(carry):
+        i, target_sq, residual_sq = carry
+        obs, act, rew, nxt, valid = store_chunk(store, i, chunk_size)
+        q_sa = jnp.take_along_axis(q_fn(obs), act[:, None], axis=1)[:, 0]
+        b = rew + gamma * jnp.max(q_fn(nxt), axis=-1)
+        b, q_sa = jnp.where(valid, b, 0.0), jnp.where(valid, q_sa, 0.0)
+        return i + 1, target_sq + b @ b, residual_sq + jnp.sum(jnp.square(q_sa - b))
+
+    zero = jnp.zeros((), dtype)
+    _, target_sq, residual_sq = jax.lax.while_loop(
+        lambda s: s[0] < num_chunks, body, (jnp.zeros((), jnp.int32), zero, zero))
+    return target_sq, residual_sq
+
+
+def dual_bellman_residual(store: SampleStore, c, state_kernel: Callable, action_table, gamma,
+                          chunk_size: int, precision=HIGHEST):
+    """:func:`bellman_residual_sums` for the dual Q of ``c`` over the stored samples."""
+    w = dual_action_weights(c, store.action, action_table, store.mask)  # (A, N)
+    return bellman_residual_sums(
+        store, lambda x: dual_preferences(state_kernel, x, w, precision), gamma, chunk_size,
+        c.dtype)
+
+
+def relative_residual(target_sq, residual_sq) -> jax.Array:
+    return jnp.sqrt(residual_sq / jnp.maximum(target_sq, jnp.finfo(target_sq.dtype).tiny))
+
+
+class LspiLearner(DualGridLearner):
+    """LSPI (Lagoudakis & Parr 2003) on the RBF grid features, in the dual (module docstring).
+
+    ``state.hyper`` supplies gamma and eta_explore; lambda is ``algo.ridge``; ``eta``, ``sigma``,
+    ``tol`` and the length scales are unused."""
+
+    name = "lspi"
+
+    def iteration(self, state: DualState, key: jax.Array):
+        """Collect, store, ``policy_iterations`` rounds of greedy + dual LSTD-Q, greedy test."""
+        self.trace_count += 1
+        c, h, prec = self.config, state.hyper, self.precision
+        tr, flat, samples, dropped = self._explore(state, key)
+        kernel = self.state_kernel(samples)
+        weights, solution_ok, system_ok = lspi_dual_policy_iteration(
+            samples, state.weights, kernel, self.action_table, h.gamma, self.algo.ridge,
+            self.algo.policy_iterations, c.chunk_size, prec)
+        target_sq, residual_sq = dual_bellman_residual(samples, weights, kernel, self.action_table,
+                                                       h.gamma, c.chunk_size, prec)
+        test, test_metrics, final = greedy_test_rollout(
+            self.env, self.preferences_fn(samples, weights, kernel), c.test_steps)
+        new_state = DualState(weights, samples, state.iteration + 1, state.rejected_full,
+                              state.dropped_samples + dropped, h)
+        solve_ok = solution_ok & system_ok
+        good = solve_ok & samples_finite(flat)
+        new_state = keep_state_on_fault(new_state, state, good)
+        metrics = iteration_metrics(
+            self.env, state, new_state, good, tr, test, test_metrics, final, samples,
+            dictionary_size=samples.count, dictionary_added=samples.count - state.samples.count,
+            dictionary_full=False, targets_finite=solution_ok, solve_ok=solve_ok,
+            target_sq=target_sq, fit_residual=relative_residual(target_sq, residual_sq),
+            solve_jitter=jnp.zeros((), self.dtype))
+        return new_state, metrics
+
+
+# ---------------------------------------------------------------------------------------------
+# KLSPI: primal LSTD-Q on an ALD dictionary's kernel features
+
+
+class LstdEquations(NamedTuple):
+    gram: jax.Array  # (C, C) P (P - gamma P'_pi)^T
+    rhs: jax.Array  # (C,) P r
+
+
+class KlspiState(NamedTuple):
+    dictionary: Dictionary
+    weights: jax.Array  # (C,) w of Q(x) = k_M(x)^T w, 0 on padding
+    samples: SampleStore
+    iteration: jax.Array  # () int32
+    rejected_full: jax.Array  # () int32, novel samples refused by a full dictionary, cumulative
+    dropped_samples: jax.Array  # () int32, transitions refused by a full sample store, cumulative
+    hyper: Hyperparameters
+
+
+def kernel_greedy_actions(d: Dictionary, w, action_codes, params: KernelParams,
+                          precision=HIGHEST) -> Callable:
+    """``states (n, ds) -> (n,)`` int32, the greedy policy of ``Q(x) = k_M(x)^T w``."""
+    aw = action_weights(d, w, action_codes, params, precision)
+    return lambda s: jnp.argmax(preferences_from_weights(s, d, aw, params, precision),
+                                axis=-1).astype(jnp.int32)
+
+
+def klspi_normal_equations(d: Dictionary, store: SampleStore, action_codes, params: KernelParams,
+                           next_action_fn: Callable, gamma, chunk_size: int, precision=HIGHEST):
+    """Whitened LSTD-Q equations ``P (P - gamma P'_pi)^T`` and ``P r``, accumulated over the chunks
+    of the store that hold samples.
+
+    Args:
+      d: the dictionary (its factor ``chol`` is L of K_MM, identity on padding).
+      store: the padded sample store (capacity a multiple of ``chunk_size``).
+      action_codes: ``(|A|, da)``; params: KDPP's kernel length scales.
+      next_action_fn: ``states (n, ds) -> (n,)`` int32, the policy pi evaluated.
+    Returns:
+      :class:`LstdEquations` and whether every entry is finite.
+    """
+    num_chunks = filled_chunks(store, chunk_size)
+
+    def body(carry):
+        i, gram, rhs = carry
+        obs, act, rew, nxt, valid = store_chunk(store, i, chunk_size)
+        pi_next = next_action_fn(nxt)
+        k = jnp.where(valid[:, None], dictionary_kernel(d, obs, action_codes[act], params,
+                                                        precision), 0.0)  # (c, C)
+        k_next = jnp.where(valid[:, None], dictionary_kernel(d, nxt, action_codes[pi_next], params,
+                                                             precision), 0.0)
+        p = solve_triangular(d.chol, k.T, lower=True)  # (C, c)
+        p_next = solve_triangular(d.chol, k_next.T, lower=True)
+        gram = gram + jnp.matmul(p, (p - gamma * p_next).T, precision=precision)
+        rhs = rhs + jnp.matmul(p, jnp.where(valid, rew, 0.0), precision=precision)
+        return i + 1, gram, rhs
+
+    cap, dtype = d.capacity, d.chol.dtype
+    init = (jnp.zeros((), jnp.int32), jnp.zeros((cap, cap), dtype), jnp.zeros((cap,), dtype))
+    _, gram, rhs = jax.lax.while_loop(lambda s: s[0] < num_chunks, body, init)
+    finite = jnp.all(jnp.isfinite(gram)) & jnp.all(jnp.isfinite(rhs))
+    return LstdEquations(gram, rhs), finite
+
+
+def solve_klspi_weights(chol, eqs: LstdEquations, ridge) -> jax.Array:
+    """``w = L^-T (P (P - gamma P'_pi)^T + lambda I)^-1 P r`` (LU), ``(C,)``; 0 on padding."""
+    c = eqs.gram.shape[0]
+    beta = jnp.linalg.solve(eqs.gram + ridge * jnp.eye(c, dtype=eqs.gram.dtype), eqs.rhs)
+    return solve_triangular(chol.T, beta, lower=False)
+
+
+def klspi_policy_iteration(d: Dictionary, w, store: SampleStore, action_codes, params, gamma, ridge,
+                           iterations: int, chunk_size: int, precision=HIGHEST):
+    """``iterations`` rounds of: pi = greedy w.r.t. Q_w, w = whitened LSTD-Q of pi.
+
+    Returns ``(w, all solutions finite, all systems finite)``; a non-finite round keeps w."""
+
+    def one_round(_, carry):
+        w, ok, system_ok = carry
+        pi = kernel_greedy_actions(d, w, action_codes, params, precision)
+        eqs, finite = klspi_normal_equations(d, store, action_codes, params, pi, gamma, chunk_size,
+                                             precision)
+        new_w = solve_klspi_weights(d.chol, eqs, ridge)
+        good = finite & jnp.all(jnp.isfinite(new_w))
+        return jnp.where(good, new_w, w), ok & jnp.all(jnp.isfinite(new_w)), system_ok & finite
+
+    return jax.lax.fori_loop(0, iterations, one_round, (w, jnp.array(True), jnp.array(True)))
+
+
+def kernel_bellman_residual(d: Dictionary, w, store: SampleStore, action_codes, params, gamma,
+                            chunk_size: int, precision=HIGHEST):
+    """:func:`bellman_residual_sums` for ``Q(x) = k_M(x)^T w``."""
+    aw = action_weights(d, w, action_codes, params, precision)
+    return bellman_residual_sums(
+        store, lambda x: preferences_from_weights(x, d, aw, params, precision), gamma, chunk_size,
+        w.dtype)
+
+
+class KlspiLearner:
+    """KLSPI (Xu, Hu & Lu 2007): LSPI on the kernel features of an ALD dictionary grown exactly as
+    in KDPP (same kernel, same ``tol``, same code); see the module docstring.
+
+    ``feature_count`` is the dictionary capacity. The state is small (a C x C factor per seed), so
+    seeds are vmapped (``seed_batching = "vmap"``)."""
+
+    name = "klspi"
+    seed_batching = "vmap"
+
+    def __init__(self, env: Any, config: LearnerConfig, algo, precision=HIGHEST,
+                 dtype=jnp.float32):
+        self.env = env
+        self.config = config
+        self.algo = algo
+        self.precision = precision
+        self.dtype = jnp.dtype(dtype)
+        self.action_codes = jnp.asarray(env.action_codes, self.dtype)
+        self.state_dim = int(env.observation_size)
+        self.feature_count = int(config.dictionary_capacity)
+        self.trace_count = 0
+
+    def init(self, **hyper_overrides) -> KlspiState:
+        c = self.config
+        return KlspiState(
+            dictionary=empty_dictionary(
+                c.dictionary_capacity, self.state_dim, self.action_codes.shape[1], self.dtype),
+            weights=jnp.zeros((c.dictionary_capacity,), self.dtype),
+            samples=empty_store(c.store_capacity, self.state_dim, self.dtype),
+            iteration=jnp.zeros((), jnp.int32),
+            rejected_full=jnp.zeros((), jnp.int32),
+            dropped_samples=jnp.zeros((), jnp.int32),
+            hyper=c.hyperparameters(self.dtype, **hyper_overrides),
+        )
+
+    def preferences_fn(self, d: Dictionary, w, params: KernelParams):
+        """``states (n, ds) -> Q (n, |A|)`` for fixed (dictionary, w)."""
+        aw = action_weights(d, w, self.action_codes, params, self.precision)
+        return lambda s: preferences_from_weights(s, d, aw, params, self.precision)
+
+    def iteration(self, state: KlspiState, key: jax.Array):
+        """Collect, grow the dictionary, store, ``policy_iterations`` rounds of LSTD-Q, test."""
+        self.trace_count += 1
+        c, h, prec = self.config, state.hyper, self.precision
+        params = h.kernel
+        d = state.dictionary
+        tr, flat = collect_samples(self.env, self.preferences_fn(d, state.weights, params), key,
+                                   state.iteration, h.eta_explore, c.num_trajectories,
+                                   c.steps_per_trajectory, self.dtype)
+        d, growth = grow_dictionary(d, flat.obs, self.action_codes[flat.action],
+                                    jnp.ones(flat.action.shape, bool), params, h.tol, h.jitter,
+                                    prec)
+        samples, dropped = append_samples(state.samples, flat)
+        # new dictionary slots carry w = 0, so Q_t is unchanged by the growth
+        weights, solution_ok, system_ok = klspi_policy_iteration(
+            d, state.weights, samples, self.action_codes, params, h.gamma, self.algo.ridge,
+            self.algo.policy_iterations, c.chunk_size, prec)
+        target_sq, residual_sq = kernel_bellman_residual(d, weights, samples, self.action_codes,
+                                                         params, h.gamma, c.chunk_size, prec)
+        test, test_metrics, final = greedy_test_rollout(
+            self.env, self.preferences_fn(d, weights, params), c.test_steps)
+        new_state = KlspiState(d, weights, samples, state.iteration + 1,
+                               state.rejected_full + growth.rejected_full,
+                               state.dropped_samples + dropped, h)
+        solve_ok = solution_ok & system_ok
+        good = solve_ok & samples_finite(flat)
+        new_state = keep_state_on_fault(new_state, state, good)
+        metrics = iteration_metrics(
+            self.env, state, new_state, good, tr, test, test_metrics, final, samples,
+            dictionary_size=d.count, dictionary_added=growth.added,
+            dictionary_full=d.count >= d.capacity, targets_finite=solution_ok, solve_ok=solve_ok,
+            target_sq=target_sq, fit_residual=relative_residual(target_sq, residual_sq),
+            solve_jitter=jnp.zeros((), self.dtype))
+        return new_state, metrics

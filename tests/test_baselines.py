@@ -1,0 +1,501 @@
+"""The paper's baselines: the factorised grid kernel against explicit features, the dual DPP and
+LSTD-Q solves against their primal forms, LSPI and KLSPI against exact Q^pi and Q* on a finite MDP,
+and the learners end to end (KDPP's interface, its t = 0 samples, ``kdpp-train``)."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import enable_x64
+
+from envs.arm import PlanarArm
+from kdpp_jax.baselines import (
+    DppLinearLearner,
+    Intractable,
+    LspiLearner,
+    grid_feature_count,
+    make_baseline,
+)
+from kdpp_jax.baselines.dpp_linear import dpp_dual_system, dual_kernel_matvec, ridge_dual_solve
+from kdpp_jax.baselines.features import (
+    action_rbf_grid,
+    action_table_gram,
+    explicit_grid_features,
+    grid_gram,
+    rbf_grid,
+    store_state_kernel,
+)
+from kdpp_jax.baselines.lspi import (
+    dual_greedy_actions,
+    klspi_normal_equations,
+    klspi_policy_iteration,
+    lspi_dual_policy_iteration,
+    lstdq_dual_solve,
+    lstdq_dual_system,
+    solve_klspi_weights,
+)
+from kdpp_jax.config import AlgoConfig
+from kdpp_jax.dictionary import empty_dictionary, grow_dictionary
+from kdpp_jax.kernels import KernelParams
+from kdpp_jax.learner import LearnerConfig, make_learner
+from kdpp_jax.preferences import action_preferences
+from kdpp_jax.samples import SampleStore
+
+PRODUCT_CODES = np.array([[i, j] for i in (-1.0, 0.0, 1.0) for j in (-1.0, 0.0, 1.0)])  # 9 actions
+
+
+def padded_store(obs, act, rew, nxt, capacity):
+    n = len(obs)
+
+    def pad(x, dtype):
+        x = np.asarray(x)
+        return jnp.asarray(np.concatenate([x, np.zeros((capacity - n,) + x.shape[1:], x.dtype)]),
+                           dtype)
+
+    return SampleStore(pad(obs, jnp.float64), pad(act, jnp.int32), pad(rew, jnp.float64),
+                       pad(nxt, jnp.float64), jnp.int32(n))
+
+
+def random_problem(rng, n=20, capacity=32):
+    """A tiny continuous problem on a 2 x 3 state grid and 2 x 3 action grid (81 features > n)."""
+    state_grid = rbf_grid(np.array([-1.0, 0.0]), np.array([1.0, 2.0]), 2, 3, jnp.float64)
+    action_grid = action_rbf_grid(PRODUCT_CODES, 3, jnp.float64)
+    obs = rng.uniform([-1.0, 0.0], [1.0, 2.0], size=(n, 2))
+    nxt = np.clip(obs + rng.normal(scale=0.3, size=(n, 2)), [-1.0, 0.0], [1.0, 2.0])
+    act = rng.integers(0, 9, size=n)
+    rew = rng.normal(size=n)
+    store = padded_store(obs, act, rew, nxt, capacity)
+
+    def phi(s, a):
+        return explicit_grid_features(s, a, state_grid, PRODUCT_CODES, "grid", action_grid)
+
+    table = action_table_gram(jnp.asarray(PRODUCT_CODES), "grid", action_grid)
+    return store, state_grid, table, phi, (obs, act, rew, nxt)
+
+
+# --- features ------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("mode", ["grid", "onehot"])
+def test_factorised_grid_kernel_equals_explicit_features(x64, rng, mode):
+    state_grid = rbf_grid(np.array([-1.0, 0.0]), np.array([1.0, 2.0]), 2, 3, jnp.float64)
+    single = np.array([[0.0, 0], [-1, 0], [1, 0], [0, -1], [0, 1]])  # the arm's single-joint set
+    codes = PRODUCT_CODES if mode == "grid" else single
+    action_grid = action_rbf_grid(codes, 3, jnp.float64)
+    np.testing.assert_allclose(action_grid.centers, [[-1, 0, 1]] * 2)  # centres -1, 0, 1; h = 1
+    np.testing.assert_allclose(state_grid.width, [1.0, 1.0])  # the centre spacing
+    s1, s2 = rng.uniform(-1, 2, size=(7, 2)), rng.uniform(-1, 2, size=(5, 2))
+    a1, a2 = rng.integers(0, len(codes), 7), rng.integers(0, len(codes), 5)
+    table = action_table_gram(jnp.asarray(codes), mode, action_grid)
+    got = grid_gram(jnp.asarray(s1), jnp.asarray(s2), state_grid) * table[a1][:, a2]
+    phi1 = explicit_grid_features(s1, a1, state_grid, codes, mode, action_grid)
+    phi2 = explicit_grid_features(s2, a2, state_grid, codes, mode, action_grid)
+    np.testing.assert_allclose(got, phi1 @ phi2.T, rtol=1e-12, atol=1e-14)
+    count = grid_feature_count(2, 2, len(codes), 3, 3, "auto")
+    assert count == phi1.shape[1] == (81 if mode == "grid" else 9 * 5)
+    if mode == "onehot":
+        np.testing.assert_array_equal(table, np.eye(5))
+
+
+def test_paper_feature_counts():
+    assert grid_feature_count(4, 4, 81, 9, 3, "auto") == 9**4 * 3**4 == 531441
+    assert grid_feature_count(10, 10, 21, 9, 3, "auto") == 9**10 * 21  # one-hot, single-joint set
+    assert grid_feature_count(10, 10, 21, 9, 3, "grid") == 9**10 * 3**10
+    learner = DppLinearLearner(PlanarArm(4), LearnerConfig(), AlgoConfig(name="dpp"))
+    assert learner.feature_count == 531441 and learner.action_features == "grid"
+    assert LspiLearner(PlanarArm(10), LearnerConfig(), AlgoConfig()).action_features == "onehot"
+
+
+def test_missing_bounds_and_intractable_are_reported():
+    class Unbounded:
+        action_codes = jnp.asarray(PRODUCT_CODES)
+        observation_size = 2
+
+    with pytest.raises(ValueError, match="no observation_bounds"):
+        DppLinearLearner(Unbounded(), LearnerConfig(), AlgoConfig())
+    with pytest.raises(Intractable) as e:
+        LspiLearner(PlanarArm(4), LearnerConfig(), AlgoConfig(max_dual_gb=1.0), dtype=jnp.float32)
+    msg = str(e.value)
+    assert "\n" not in msg and "5.314e+05 primal features" in msg and "30720 stored samples" in msg
+    assert e.value.feature_count == 531441 and e.value.primal_bytes == 531441**2 * 4
+    assert e.value.dual_bytes > 1e9
+
+
+# --- dual solves against their primal forms ------------------------------------------------------
+
+
+def test_dual_dpp_ridge_equals_primal_ridge(x64, rng):
+    """Eq. 13: the chunked dual targets and ridge solve equal the primal ones on explicit features,
+    with 81 features, 20 samples in a 32-slot store of 8-row chunks (the last one part padding)."""
+    gamma, eta, sigma = 0.9, 0.7, 0.1
+    store, state_grid, table, phi, (obs, act, rew, nxt) = random_problem(rng)
+    n = len(obs)
+    c0 = np.concatenate([rng.normal(size=n), np.zeros(32 - n)])
+
+    @jax.jit
+    def solve(store, c0):
+        kernel = store_state_kernel(store.obs, state_grid)
+        system, y, finite = dpp_dual_system(store, c0, kernel, table, gamma, eta, sigma, 8)
+        c, info = ridge_dual_solve(system, y)
+        return y, finite, c, info, dual_kernel_matvec(store, c, kernel, table, 8)
+
+    y, finite, c, info, fitted = solve(store, jnp.asarray(c0))
+
+    big_phi = phi(obs, act)  # (n, 81)
+    theta0 = big_phi.T @ c0[:n]
+
+    def psi_all(states):
+        return np.stack([phi(states, np.full(len(states), a)) @ theta0 for a in range(9)], 1)
+
+    def mop(p):
+        w = np.exp(eta * (p - p.max(1, keepdims=True)))
+        return (w / w.sum(1, keepdims=True) * p).sum(1)
+
+    ps, pn = psi_all(obs), psi_all(nxt)
+    y_ref = ps[np.arange(n), act] + rew + gamma * mop(pn) - mop(ps)
+    theta = np.linalg.solve(big_phi.T @ big_phi + sigma**2 * np.eye(81), big_phi.T @ y_ref)
+    assert bool(finite) and bool(info.ok)
+    np.testing.assert_allclose(y[:n], y_ref, rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(big_phi.T @ np.asarray(c[:n]), theta, rtol=1e-7, atol=1e-8)
+    np.testing.assert_allclose(c[n:], 0.0)
+    probe_s, probe_a = rng.uniform([-1, 0], [1, 2], size=(6, 2)), rng.integers(0, 9, 6)
+    dual_pred = (grid_gram(jnp.asarray(probe_s), store.obs[:n], state_grid)
+                 * table[probe_a][:, store.action[:n]]) @ c[:n]
+    np.testing.assert_allclose(dual_pred, phi(probe_s, probe_a) @ theta, rtol=1e-7, atol=1e-8)
+    np.testing.assert_allclose(fitted[:n], big_phi @ theta, rtol=1e-7, atol=1e-8)
+
+
+def test_dual_lstdq_equals_primal_lstdq(x64, rng):
+    """The dual system (K - gamma K'_pi + lambda I) c = r gives w = Phi^T c, the primal solution,
+    with pi greedy w.r.t. a random dual Q (the path LSPI takes)."""
+    gamma, ridge = 0.9, 1e-2
+    store, state_grid, table, phi, (obs, act, rew, nxt) = random_problem(rng)
+    n = len(obs)
+    c0 = np.concatenate([rng.normal(size=n), np.zeros(32 - n)])
+
+    @jax.jit
+    def solve(store, c0):
+        kernel = store_state_kernel(store.obs, state_grid)
+        pi = dual_greedy_actions(kernel, store, c0, table)
+        system, rhs, finite = lstdq_dual_system(store, kernel, table, pi, gamma, ridge, 8)
+        c = lstdq_dual_solve(system, rhs)
+        c_lspi, ok, _ = lspi_dual_policy_iteration(store, c0, kernel, table, gamma, ridge, 1, 8)
+        return pi(store.next_obs), finite, c, c_lspi, ok
+
+    pi_next, finite, c, c_lspi, ok = solve(store, jnp.asarray(c0))
+
+    big_phi = phi(obs, act)
+    theta0 = big_phi.T @ c0[:n]
+    q_next = np.stack([phi(nxt, np.full(n, a)) @ theta0 for a in range(9)], 1)
+    pi_ref = q_next.argmax(1)
+    np.testing.assert_array_equal(pi_next[:n], pi_ref)
+    phi_next = phi(nxt, pi_ref)
+    w = np.linalg.solve(big_phi.T @ (big_phi - gamma * phi_next) + ridge * np.eye(81),
+                        big_phi.T @ rew)
+    assert bool(finite) and bool(ok)
+    np.testing.assert_allclose(big_phi.T @ np.asarray(c[:n]), w, rtol=1e-7, atol=1e-9)
+    np.testing.assert_allclose(c[n:], 0.0)
+    np.testing.assert_allclose(c_lspi, c, rtol=1e-12, atol=1e-12)
+
+
+# --- a finite MDP: exact Q^pi and Q* -------------------------------------------------------------
+
+GAMMA = 0.9
+
+
+@pytest.fixture
+def mdp(rng):
+    """5 states x 2 actions, deterministic transitions, every (s, a) sampled once (10 samples)."""
+    nxt = rng.integers(0, 5, size=(5, 2))
+    reward = rng.normal(size=(5, 2))
+    s, a = np.meshgrid(np.arange(5), np.arange(2), indexing="ij")
+    s, a = s.ravel(), a.ravel()
+    return nxt, reward, s, a
+
+
+def q_of_policy(nxt, reward, pi):
+    idx = np.arange(10).reshape(5, 2)
+    m = np.eye(10)
+    for s in range(5):
+        for a in range(2):
+            m[idx[s, a], idx[nxt[s, a], pi[nxt[s, a]]]] -= GAMMA
+    return np.linalg.solve(m, reward.ravel()).reshape(5, 2)
+
+
+def q_star(nxt, reward):
+    q = np.zeros((5, 2))
+    for _ in range(2000):
+        q = reward + GAMMA * q.max(1)[nxt]
+    return q
+
+
+def indicator_store(nxt, s, a, scale=1.0):
+    obs = (s * scale)[:, None].astype(float)
+    nobs = (nxt[s, a] * scale)[:, None].astype(float)
+    return obs, nobs
+
+
+def test_lstdq_and_lspi_are_exact_on_a_finite_mdp(x64, mdp):
+    """With indicator features (K = I) the dual LSTD-Q gives Q^pi, and LSPI iterated gives Q*."""
+    nxt, reward, s, a = mdp
+    obs, nobs = indicator_store(nxt, s, a)
+    store = padded_store(obs, a, reward[s, a], nobs, 16)
+    mask = np.arange(16) < 10
+
+    def kernel(states):  # the state indicator against the store's states
+        same = states[:, None, 0] == store.obs[None, :, 0]
+        return jnp.where(same & mask[None, :], 1.0, 0.0)
+
+    table = jnp.eye(2)
+    pi = np.array([1, 0, 0, 1, 1])
+
+    @jax.jit
+    def solve(store):
+        system, rhs, _ = lstdq_dual_system(store, kernel, table,
+                                           lambda st: jnp.asarray(pi)[st[:, 0].astype(jnp.int32)],
+                                           GAMMA, 1e-10, 8)
+        c_star, ok, _ = lspi_dual_policy_iteration(store, jnp.zeros(16), kernel, table, GAMMA,
+                                                   1e-10, 30, 8)
+        return lstdq_dual_solve(system, rhs), c_star, ok
+
+    c, c_star, ok = solve(store)
+    np.testing.assert_allclose(c[:10], q_of_policy(nxt, reward, pi)[s, a], rtol=1e-6, atol=1e-6)
+    assert bool(ok)
+    np.testing.assert_allclose(c_star[:10], q_star(nxt, reward)[s, a], rtol=1e-6, atol=1e-6)
+
+
+def test_klspi_gives_q_star_on_far_apart_points(x64, mdp):
+    """The MDP embedded as points 10 apart with unit length scales (K_MM = I to e^-50): KLSPI's
+    ALD dictionary holds every (s, a), its LSTD-Q gives Q^pi and its policy iteration Q*."""
+    nxt, reward, s, a = mdp
+    codes = jnp.asarray([[-5.0], [5.0]])
+    params = KernelParams(1.0, 1.0)
+    obs, nobs = indicator_store(nxt, s, a, scale=10.0)
+    store = padded_store(obs, a, reward[s, a], nobs, 16)
+    pi = np.array([0, 1, 1, 0, 1])
+
+    @jax.jit
+    def solve(store):
+        d, _ = grow_dictionary(empty_dictionary(12, 1, 1, jnp.float64), store.obs[:10],
+                               codes[store.action[:10]], jnp.ones(10, bool), params, 1e-4, 1e-12)
+        eqs, finite = klspi_normal_equations(
+            d, store, codes, params, lambda st: jnp.asarray(pi)[(st[:, 0] / 10).astype(jnp.int32)],
+            GAMMA, 8)
+        w = solve_klspi_weights(d.chol, eqs, 1e-10)
+        w_star, ok, _ = klspi_policy_iteration(d, jnp.zeros(12), store, codes, params, GAMMA,
+                                               1e-10, 30, 8)
+        states = jnp.arange(5.0)[:, None] * 10.0
+        q_table = lambda w: action_preferences(states, d, w, codes, params)  # noqa: E731
+        return d.count, finite, w, q_table(w), q_table(w_star), ok
+
+    count, finite, w, q_pi, q_opt, ok = solve(store)
+    assert int(count) == 10 and bool(finite) and bool(ok)
+    np.testing.assert_allclose(q_pi, q_of_policy(nxt, reward, pi), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(w[10:], 0.0)
+    np.testing.assert_allclose(q_opt, q_star(nxt, reward), rtol=1e-6, atol=1e-6)
+
+
+def test_klspi_at_gamma_zero_is_kdpp_regression(x64, rng):
+    """gamma = 0 turns the whitened LSTD-Q into KDPP's subset-of-regressors solve
+    (lambda = sigma^2)."""
+    from kdpp_jax.dictionary import dictionary_kernel
+    from kdpp_jax.regression import subset_of_regressors_solve
+
+    params, sigma = KernelParams(1.5, 3.0), 0.1
+    codes = jnp.asarray(PRODUCT_CODES)
+    obs, nxt = rng.uniform(-1, 1, size=(40, 2)), rng.uniform(-1, 1, size=(40, 2))
+    act, rew = rng.integers(0, 9, 40), rng.normal(size=40)
+    store = padded_store(obs, act, rew, nxt, 48)
+
+    @jax.jit
+    def solve(store):
+        d, _ = grow_dictionary(empty_dictionary(40, 2, 2, jnp.float64), store.obs[:40],
+                               codes[store.action[:40]], jnp.ones(40, bool), params, 1e-3, 1e-9)
+        eqs, _ = klspi_normal_equations(d, store, codes, params,
+                                        lambda st: jnp.zeros(len(st), jnp.int32), 0.0, 16)
+        w = solve_klspi_weights(d.chol, eqs, sigma**2)
+        knm = dictionary_kernel(d, store.obs[:40], codes[store.action[:40]], params)
+        alpha, _ = subset_of_regressors_solve(d.chol, knm, store.reward[:40], sigma)
+        return d.count, knm @ w, knm @ alpha
+
+    count, fit_klspi, fit_kdpp = solve(store)
+    assert 5 < int(count) < 40  # a sparse dictionary: SoR, not the full kernel ridge
+    np.testing.assert_allclose(fit_klspi, fit_kdpp, rtol=1e-8, atol=1e-8)
+
+
+# --- the learners end to end ---------------------------------------------------------------------
+
+TINY_KDPP = dict(num_trajectories=3, steps_per_trajectory=8, test_steps=8, max_iterations=2,
+                 dictionary_capacity=64, chunk_size=32)
+TINY_TOML = """
+[env]
+name = "arm"
+num_joints = 2
+
+[kdpp]
+num_trajectories = 3
+steps_per_trajectory = 8
+test_steps = 8
+max_iterations = 2
+dictionary_capacity = 64
+chunk_size = 32
+"""
+ALGO = AlgoConfig(policy_iterations=2)
+
+
+def train_keys(seeds, t):
+    """The keys kdpp-train uses for iteration t with ``seeds`` seeds and run.seed = 0."""
+    seed_keys = jax.random.split(jax.random.PRNGKey(0), seeds)
+    return jax.vmap(lambda k: jax.random.fold_in(k, t))(seed_keys)
+
+
+@pytest.fixture(scope="module")
+def kdpp_first_iteration():
+    with enable_x64():
+        learner = make_learner(PlanarArm(2), LearnerConfig(**TINY_KDPP), dtype=jnp.float64)
+        state, metrics = jax.jit(learner.iteration)(learner.init(), train_keys(2, 0)[0])
+        return jax.device_get(state.samples), jax.device_get(metrics)
+
+
+@pytest.fixture(scope="module")
+def baseline_runs():
+    """Two jitted iterations of each baseline with kdpp-train's keys for seed 0 of 2."""
+    out = {}
+    with enable_x64():
+        for name in ("dpp", "lspi", "klspi"):
+            learner = make_baseline(name, PlanarArm(2), LearnerConfig(**TINY_KDPP), ALGO,
+                                    dtype=jnp.float64)
+            step = jax.jit(learner.iteration)
+            state = learner.init()
+            states, metrics = [], []
+            for t in range(2):
+                state, m = step(state, train_keys(2, t)[0])
+                states.append(jax.device_get(state))
+                metrics.append(jax.device_get(m))
+            out[name] = (learner, states, metrics)
+    return out
+
+
+@pytest.mark.parametrize("name", ["dpp", "lspi", "klspi"])
+def test_baseline_learners_end_to_end(name, baseline_runs, kdpp_first_iteration):
+    learner, states, metrics = baseline_runs[name]
+    kdpp_samples, kdpp_metrics = kdpp_first_iteration
+    assert learner.trace_count == 1
+    assert learner.seed_batching == ("vmap" if name == "klspi" else "map")
+    for t, m in enumerate(metrics):
+        assert set(m) == set(kdpp_metrics)
+        for k, v in m.items():
+            assert np.all(np.isfinite(np.asarray(v, float))), (name, k)
+        assert int(m["iteration"]) == t and int(m["samples"]) == 24 * (t + 1)
+        assert bool(m["targets_finite"]) and bool(m["solve_ok"]) and not bool(m["state_kept"])
+        np.testing.assert_allclose(np.sum(m["trace_reward"]), m["test_return"], rtol=1e-6)
+        assert np.asarray(m["trace_obs"]).shape == (8, 2)
+        if name == "klspi":
+            assert int(m["dictionary_size"]) == int(states[t].dictionary.count) <= 64
+        else:  # the dual basis is the store
+            assert int(m["dictionary_size"]) == 24 * (t + 1) == int(m["dictionary_added"]) * (t + 1)
+    # t = 0 explores uniformly with KDPP's sampling stream: the same samples for the same key
+    got, want = states[0].samples, kdpp_samples
+    assert int(got.count) == int(want.count) == 24
+    for field in ("obs", "action", "reward", "next_obs"):
+        np.testing.assert_array_equal(getattr(got, field), getattr(want, field))
+    np.testing.assert_allclose(metrics[0]["explore_return"], kdpp_metrics["explore_return"])
+    if name == "dpp":  # the ridge fit to its own targets is close (sigma = 0.01)
+        assert float(metrics[-1]["fit_residual"]) < 0.05
+
+
+def test_dpp_fault_keeps_the_whole_previous_state(x64):
+    """A NaN reward poisons the DPP targets: the iteration is flagged and nothing is stored."""
+
+    class NanArm(PlanarArm):
+        def step(self, state, action):
+            nxt = super().step(state, action)
+            return nxt._replace(reward=jnp.where(nxt.obs[0] > 0.1, jnp.nan, nxt.reward))
+
+    learner = DppLinearLearner(NanArm(2), LearnerConfig(**TINY_KDPP), ALGO, dtype=jnp.float64)
+    state, m = jax.jit(learner.iteration)(learner.init(), jax.random.PRNGKey(0))
+    assert not bool(m["targets_finite"]) and bool(m["state_kept"])
+    assert int(state.samples.count) == 0 and int(state.iteration) == 1
+    assert bool(jnp.all(state.weights == 0.0))
+
+
+def test_baseline_states_checkpoint_round_trip(tmp_path, x64):
+    from kdpp_jax.checkpoint import load_latest_checkpoint, save_checkpoint
+    from kdpp_jax.train import stack_states
+
+    for name in ("dpp", "klspi"):
+        learner = make_baseline(name, PlanarArm(2), LearnerConfig(**TINY_KDPP), ALGO,
+                                dtype=jnp.float64)
+        template = stack_states([learner.init()] * 2)
+        state = jax.tree_util.tree_map(lambda x: x + 3, template)
+        save_checkpoint(tmp_path / name, state, 1, [None, 1], {}, {"algo": name})
+        ck = load_latest_checkpoint(tmp_path / name, template, {"algo": name})
+        assert type(ck.state) is type(template)
+        for x, y in zip(jax.tree_util.tree_leaves(ck.state), jax.tree_util.tree_leaves(state),
+                        strict=True):
+            assert x.dtype == y.dtype
+            np.testing.assert_array_equal(x, y)
+
+
+@pytest.fixture
+def restore_x64():
+    """kdpp-train turns float64 on for the whole process; put the flag back afterwards."""
+    before = jax.config.read("jax_enable_x64")
+    yield
+    jax.config.update("jax_enable_x64", before)
+
+
+@pytest.mark.parametrize("name", ["dpp", "klspi"])
+def test_kdpp_train_runs_a_baseline(tmp_path, capsys, restore_x64, baseline_runs, name):
+    """kdpp-train with algo.name set: 2 seeds (lax.map for DPP, vmap for KLSPI), summary with algo
+    and feature_count, and seed 0's metrics equal to the learner run alone with the same keys."""
+    from kdpp_jax.train import main
+
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY_TOML)
+    out = tmp_path / "run"
+    rc = main([str(cfg), "--quiet", "--seeds", "2", "--out", str(out),
+               "--set", f"algo.name={name}", "--set", "algo.policy_iterations=2"])
+    assert rc == 0
+    assert capsys.readouterr().out.startswith("tiny: success")
+    summary = json.loads((out / "summary.json").read_text())
+    learner, _, metrics = baseline_runs[name]
+    assert summary["algo"] == name and summary["status"] == "completed"
+    want_features = 9**2 * 3**2 if name == "dpp" else 64  # the grid; the dictionary capacity
+    assert summary["feature_count"] == learner.feature_count == want_features
+    assert summary["peak_memory_bytes"] > 0
+    assert summary["peak_memory_kind"] in ("device", "host_rss")
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    seed0 = [r for r in rows if r["seed"] == 0]
+    assert summary["dictionary_size"][0] == seed0[-1]["dictionary_size"]
+    assert len(seed0) == len(metrics) == 2
+    for row, m in zip(seed0, metrics, strict=True):
+        np.testing.assert_allclose(row["test_return"], float(m["test_return"]), rtol=1e-9)
+        np.testing.assert_allclose(row["target_rms"], float(m["target_rms"]), rtol=1e-9)
+
+
+def test_kdpp_train_reports_intractable_and_bad_names(tmp_path, capsys, restore_x64):
+    from kdpp_jax.train import main
+
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY_TOML)
+    out = tmp_path / "run"
+    rc = main([str(cfg), "--quiet", "--out", str(out), "--set", "algo.name=lspi",
+               "--set", "algo.max_dual_gb=1e-9"])
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert rc == 0 and len(lines) == 1
+    assert lines[0].startswith("tiny: intractable: lspi: 729 primal features")
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "intractable" and summary["algo"] == "lspi"
+    assert summary["feature_count"] == 729 and "max_dual_gb" in summary["reason"]
+    assert not (out / "metrics.jsonl").exists()
+    assert json.loads((out / "config.json").read_text())["algo"]["name"] == "lspi"
+
+    assert main([str(cfg), "--out", str(out), "--set", "algo.name=lsp"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["kdpp-train: error: algo.name must be one of 'kdpp', 'klspi', 'dpp', 'lspi', "
+                   "got 'lsp' (did you mean 'lspi'?)"]
+    assert main([str(cfg), "--out", str(out), "--set", "algo.ridge=-1"]) == 2
+    assert "algo.ridge must be > 0" in capsys.readouterr().err

@@ -1,0 +1,155 @@
+"""Tests of the environment throughput benchmark (scripts/bench_envs.py) at tiny sizes.
+
+One module-scoped ``bench_envs.run`` (arm DOF 4 at batch 1 and 64, hand batch 2, 4 actions) serves
+every test; the hand comparison reuses the MJX executable that run compiled (MJX compiles slowly
+on CPU), so the whole module takes about one MJX compilation.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "scripts"))
+
+import bench_envs  # noqa: E402
+
+HAND_BATCH = 2
+HAND_ACTIONS = 4  # 200 physics steps; trajectory 0 = grip, twist, twist, release
+ARM_STEPS = 5
+SEED = 0
+
+# MJX (float32) against C MuJoCo (float64), final qpos after 4 actions (200 physics steps) from the
+# same state with the same controls, max abs difference (rad), as measured on a 2-core CPU:
+#   this test's two sequences: 7.4e-5 (scripted) and 1.3e-4 (random);
+#   256 random 4-action sequences: median 1.2e-6, 99th percentile 2.3e-4, worst 3.5e-4, all of it
+#   in the cap hinge (whose friction loss turns float32 rounding at stick-slip into a little more
+#   or less slip); the finger joints agree to 4.3e-5.
+# The tolerance leaves 3x over that worst case and 8x over this test's sequences.  It is tight
+# enough to catch mismatched controls: the same controls applied one physics step (5 ms) late move
+# the scripted trajectory's final qpos by 3e-3 (checked below); a different action, by ~4e-2.
+QPOS_ATOL = 1e-3
+
+
+@pytest.fixture(scope="module")
+def rows():
+    return bench_envs.run(
+        quick=True,
+        arm_dofs=[4],
+        arm_batches=[1, 64],
+        hand_batches=[HAND_BATCH],
+        steps=ARM_STEPS,
+        hand_actions=HAND_ACTIONS,
+        repeats=2,
+        row_budget_s=0.2,
+        seed=SEED,
+        progress=False,
+    )
+
+
+def _positive(x) -> bool:
+    return isinstance(x, (int, float)) and math.isfinite(x) and x > 0
+
+
+def test_rows_complete_and_positive(rows):
+    from kdpp_jax.train import device_description
+
+    keys = [(r["bench"], r.get("dof"), r["batch"], r.get("threads")) for r in rows]
+    threads = bench_envs.usable_cpus()
+    assert keys == [
+        ("arm", 4, 1, None),
+        ("arm", 4, 64, None),
+        ("hand_mjx", None, HAND_BATCH, None),
+        ("hand_c", None, HAND_BATCH, threads),
+        ("hand_c", None, HAND_BATCH, 1),
+    ]
+    common = {"bench", "batch", "steps_per_s", "compile_s", "warmup_s", "wall_s", "repeats",
+              "device", "dtype"}  # fmt: skip
+    for r in rows:
+        assert common <= set(r), (r["bench"], common - set(r))
+        assert r["device"] == device_description()
+        for k in ("steps_per_s", "wall_s", "warmup_s", "repeats"):
+            assert _positive(r[k]), (r["bench"], k, r[k])
+        assert 1 <= r["repeats"] <= 2
+        if r["bench"] == "arm":
+            assert r["dtype"] == "float32" and _positive(r["compile_s"])
+            assert r["action_set"] == "product" and r["num_actions"] == 81
+            assert math.isclose(r["steps_per_s"] * r["wall_s"], r["batch"] * ARM_STEPS)
+        else:
+            physics = r["batch"] * HAND_ACTIONS * 50
+            assert r["physics_steps_per_action"] == 50 and r["actions"] == HAND_ACTIONS
+            assert math.isclose(r["steps_per_s"] * r["wall_s"], physics)
+            assert math.isclose(r["steps_per_s"], 50 * r["action_steps_per_s"])
+        if r["bench"] == "hand_mjx":
+            assert r["dtype"] == "float32" and _positive(r["compile_s"])
+            assert _positive(r["mjx_over_c"])
+            assert 0 <= r["qpos_err_vs_c"] < QPOS_ATOL
+        if r["bench"] == "hand_c":
+            assert r["dtype"] == "float64" and r["compile_s"] is None
+            assert r["cpu"] == bench_envs.host_cpu()
+    table = bench_envs.format_table(rows)
+    assert table.splitlines()[0] == f"device: {device_description()}"
+    assert len(table.splitlines()) == 4 + len(rows)
+
+
+def test_c_and_mjx_hand_end_in_the_same_qpos(rows):
+    env = bench_envs.hand_env()
+    actions = bench_envs.hand_actions(HAND_BATCH, HAND_ACTIONS, SEED)  # the benchmark's sequences
+    q_mjx = bench_envs.mjx_final_qpos(actions)  # (B, nq)
+    with bench_envs.CHandRollout(env, 2) as c_pool, bench_envs.CHandRollout(env, 1) as c_one:
+        q_c = c_pool.final_qpos(actions)
+        np.testing.assert_array_equal(c_one.final_qpos(actions), q_c)
+        # the rollout API gets the env's initial state and controls: it agrees with C MuJoCo
+        # stepped in a Python loop by the env's own reference rollout
+        for b in range(HAND_BATCH):
+            ref = env.mujoco_rollout(actions[b])["qpos"][-1]
+            np.testing.assert_allclose(q_c[b], ref, rtol=0, atol=1e-12)
+        # the same controls one physics step late: far outside the tolerance
+        late = c_pool.prepare(actions)
+        late["control"] = np.concatenate([late["control"][:, :1] * 0, late["control"][:, :-1]], 1)
+        q_late = c_pool.rollout(late)
+    assert q_mjx.dtype == np.float32 and q_mjx.shape == q_c.shape == (HAND_BATCH, env.mj_model.nq)
+    err = np.abs(q_mjx - q_c).max()
+    assert err < QPOS_ATOL, err
+    assert np.abs(q_late[0] - q_c[0]).max() > 2 * QPOS_ATOL
+    # the comparison is not of a hand at rest: the scripted trajectory turned the cap by ~36 deg
+    cap = env.mj_model.jnt_qposadr[env.mj_model.joint("cap").id]
+    assert q_c[0, cap] - env.mj_init_data.qpos[cap] > 0.5
+    # and the benchmark row measured the same difference
+    row = next(r for r in rows if r["bench"] == "hand_mjx")
+    assert math.isclose(row["qpos_err_vs_c"], float(err), rel_tol=1e-6, abs_tol=1e-9)
+
+
+def test_options_and_parser():
+    p = bench_envs.build_parser()
+    args = p.parse_args(["--quick", "--arm-batches", "1,2^4", "--hand-batches", "3",
+                         "--steps", "7"])  # fmt: skip
+    opts = bench_envs.make_options(args)
+    assert opts.arm_batches == (1, 16) and opts.hand_batches == (3,) and opts.steps == 7
+    assert opts.repeats == 3 and opts.arm_dofs == bench_envs.ARM_DOFS
+    full = bench_envs.make_options()
+    assert full.arm_batches[-1] == 2**20 and full.hand_batches == bench_envs.HAND_BATCHES
+    # a driver's namespace may carry other options: ignored; a misspelt keyword is an error
+    args.other_bench_option = 1
+    assert bench_envs.make_options(args, repeats=9).repeats == 9
+    with pytest.raises(TypeError, match="stpes"):
+        bench_envs.make_options(stpes=3)
+    with pytest.raises(ValueError, match="hand_batches"):
+        bench_envs.make_options(hand_batches=[0])
+    with pytest.raises(SystemExit):
+        p.parse_args(["--arm-batches", "1,x"])
+
+
+def test_hand_actions():
+    from envs.hand import NUM_ACTIONS, unscrew_script
+
+    a = bench_envs.hand_actions(5, 8, seed=3)
+    assert a.shape == (5, 8) and a.dtype == np.int32
+    assert a.min() >= 0 and a.max() < NUM_ACTIONS
+    assert list(a[0]) == unscrew_script(2)[:8]
+    np.testing.assert_array_equal(a, bench_envs.hand_actions(5, 8, seed=3))

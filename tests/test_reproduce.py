@@ -1,0 +1,204 @@
+"""scripts/reproduce.py on a tiny grid: rows match the runs' summaries, a failing combination does
+not stop the grid, the results.md block is replaced (not duplicated), and the figures exist."""
+
+import json
+import re
+import shutil
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kdpp_jax import config as kdpp_config
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "scripts" / "reproduce.py"
+BEGIN, END = "<!-- reproduce:begin -->", "<!-- reproduce:end -->"
+TITLE = "## The arm: Section IV reproduction"
+LABEL = {"kdpp": "KDPP", "klspi": "KLSPI", "dpp": "DPP", "lspi": "LSPI"}
+# the baselines exist once the library has an [algo] section; until then only KDPP runs
+ALGOS = ["kdpp"] + (["klspi", "dpp", "lspi"] if hasattr(kdpp_config, "AlgoConfig") else [])
+# 2 iterations of 5-step trajectories. A capacity of 64 is below the 20 x 5 samples one arm4
+# iteration adds but above arm10_10x50's 10 x 5, so arm4 fails in kdpp-train's config check and
+# arm10_10x50 runs: a failure that comes first in the grid and must not stop it. DPP and LSPI get
+# a memory limit they exceed, so they stop as intractable, in about a second.
+TINY = ["--seeds", "2", "--set", "kdpp.max_iterations=2", "--set", "kdpp.steps_per_trajectory=5",
+        "--set", "kdpp.test_steps=5", "--set", "kdpp.dictionary_capacity=64",
+        "--set", "kdpp.chunk_size=64"] + (["--set", "algo.max_dual_gb=1e-6"] if len(ALGOS) > 1
+                                          else [])
+
+
+def reproduce(*args, timeout=300):
+    return subprocess.run([sys.executable, str(SCRIPT), *args], capture_output=True, text=True,
+                          cwd=ROOT, timeout=timeout)
+
+
+def table_rows(md: str, arm: str) -> dict:
+    """``{label: cells}`` of the table under the ``(`arm`)`` heading of the reproduce block."""
+    block = md.split(BEGIN, 1)[1].split(END, 1)[0]
+    section = re.split(r"^### ", block, flags=re.M)
+    (text,) = [s for s in section if s.splitlines()[0].endswith(f"(`{arm}`)")]
+    rows = {}
+    for line in text.splitlines():
+        cells = [c.strip() for c in re.split(r"(?<!\\)\|", line.strip())[1:-1]]
+        if cells and cells[0] in LABEL.values():
+            rows[cells[0]] = cells
+    return rows
+
+
+def without_section(md: str) -> str:
+    start = md.index(TITLE)
+    end = md.index(END) + len(END) + 2  # the markers' section and the blank line after it
+    return md[:start] + md[end:]
+
+
+def is_png(path: Path) -> bool:
+    return path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def check_row(cells, summary, metrics_path):
+    if summary.get("status") == "intractable":
+        assert cells[1].startswith("intractable") and summary.get("reason", "") in cells[1]
+        return
+    its = [s for s in summary["iterations_to_success"] if s is not None]
+    assert cells[1] == f"{len(its)}/{summary['seeds']}"
+    rewards = [r for r in summary["final_reward"] if r is not None]
+    assert cells[3] == format(float(np.median(rewards)), ".3g")
+    if summary.get("algo", "kdpp") in ("kdpp", "klspi"):
+        d = summary["dictionary_size"]
+        assert cells[4] == f"{np.mean(d):.0f} ({min(d):.0f}-{max(d):.0f})"
+    walls = {}
+    for line in metrics_path.read_text().splitlines():
+        r = json.loads(line)
+        walls.setdefault(r["iteration"], r["wall_s"])
+    want = f"{np.median(list(walls.values())):.3g} ({summary['wall_s_per_iteration']:.3g})"
+    assert cells[5] == want
+
+
+def test_reproduce_grid(tmp_path):
+    pytest.importorskip("matplotlib")
+    # the premise of TINY's capacity: arm4 gathers 20 trajectories, arm10_10x50 10
+    assert tomllib.loads((ROOT / "configs/arm4.toml").read_text())["kdpp"]["num_trajectories"] == 20
+    assert tomllib.loads((ROOT / "configs/arm10_10x50.toml").read_text())["kdpp"][
+        "num_trajectories"] == 10
+    docs, out_root = tmp_path / "docs", tmp_path / "runs"
+    docs.mkdir()
+    original = (ROOT / "docs" / "results.md").read_text()
+    shutil.copy(ROOT / "docs" / "results.md", docs / "results.md")
+    common = ["--out-root", str(out_root), "--docs", str(docs)]
+
+    proc = reproduce("--only", "arm4,arm10_10x50", "--algos", ",".join(ALGOS), *TINY, *common)
+    assert proc.returncode == 0, proc.stderr
+    n = 2 * len(ALGOS)
+    assert f"[1/{n}] arm4-kdpp: failed" in proc.stderr
+    assert f"[{len(ALGOS) + 1}/{n}] arm10_10x50-kdpp: ok" in proc.stderr  # the grid went on
+    record = json.loads((out_root / "arm4-kdpp" / "reproduce.json").read_text())
+    assert record["status"] == "failed" and record["returncode"] == 2
+    assert "dictionary_capacity" in record["reason"]
+
+    md = (docs / "results.md").read_text()
+    assert md.count(BEGIN) == md.count(END) == md.count(TITLE) == 1
+    assert md.index(TITLE) < md.index("## The hand")
+    assert without_section(md) == original  # nothing else in the file changed
+    assert table_rows(md, "arm4")["KDPP"][1].startswith(
+        "failed: kdpp-train: error: kdpp.dictionary_capacity")
+    rows = json.loads((out_root / "grid.json").read_text())["rows"]
+    grid = {(r["arm"], r["algo"]): r for r in rows}
+    rows = table_rows(md, "arm10_10x50")
+    for algo in ALGOS:
+        run = out_root / f"arm10_10x50-{algo}"
+        summary = json.loads((run / "summary.json").read_text())
+        check_row(rows[LABEL[algo]], summary, run / "metrics.jsonl")
+        row = grid[("arm10_10x50", algo)]
+        if algo in ("dpp", "lspi"):
+            assert row["status"] == summary["status"] == "intractable"
+        else:
+            assert row["status"] == "ok" and row["seeds"] == summary["seeds"] == 2
+            assert row["dictionary_size_mean"] == pytest.approx(np.mean(summary["dictionary_size"]))
+            assert row["s_per_iteration"] == summary["wall_s_per_iteration"]
+    assert grid[("arm4", "kdpp")]["status"] == "failed"
+    assert is_png(docs / "repro_learning_curves.png") and is_png(docs / "repro_dictionary_size.png")
+
+    # a person's note survives; a second report replaces the block instead of adding one
+    cells = table_rows(md, "arm10_10x50")["KDPP"]
+    line = "| " + " | ".join(cells) + " |"
+    assert line in md
+    (docs / "results.md").write_text(md.replace(line, line[:-2] + "a note |"))
+    again = reproduce("--report-only", *common)
+    assert again.returncode == 0, again.stderr
+    md2 = (docs / "results.md").read_text()
+    assert md2.count(BEGIN) == md2.count(END) == md2.count(TITLE) == 1
+    assert without_section(md2) == original
+    assert table_rows(md2, "arm10_10x50")["KDPP"][-1] == "a note"
+
+    # a resumed grid reuses a finished run without running it again
+    summary_path = out_root / "arm10_10x50-kdpp" / "summary.json"
+    stamp = summary_path.stat().st_mtime_ns
+    reuse = reproduce("--only", "arm10_10x50", "--algos", "kdpp", "--skip-existing", *TINY, *common)
+    assert reuse.returncode == 0, reuse.stderr
+    assert "arm10_10x50-kdpp: exists, reused (ok)" in reuse.stderr
+    assert "running" not in reuse.stderr and summary_path.stat().st_mtime_ns == stamp
+
+
+def _fake_run(run: Path, summary: dict, iterations: int = 0) -> None:
+    run.mkdir(parents=True)
+    (run / "summary.json").write_text(json.dumps(summary))
+    if iterations:
+        rows = [{"iteration": t, "seed": s, "final_reward": -50.0 / (t + 1), "test_return": -1.0,
+                 "success": False, "dictionary_size": 10 * t, "wall_s": 0.5 + t}
+                for t in range(iterations) for s in range(2)]
+        (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+
+def test_report_renders_baselines_and_intractable_runs(tmp_path):
+    """The summary fields the baselines add (algo, feature_count, peak memory, intractable)."""
+    pytest.importorskip("matplotlib")
+    out_root, docs = tmp_path / "runs", tmp_path / "docs"
+    base = {"seeds": 2, "success_rate": 0.5, "iterations_to_success": [3, None],
+            "final_reward": [-0.5, -4.0], "iterations_run": 3, "wall_s": 6.0,
+            "wall_s_per_iteration": 2.0, "device": "cpu: test", "peak_memory_bytes": 1.5e9,
+            "peak_memory_kind": "host RSS"}
+    _fake_run(out_root / "arm4-lspi", {**base, "algo": "lspi", "feature_count": 531441,
+                                       "dictionary_size": [400, 420]}, iterations=3)
+    _fake_run(out_root / "arm4-dpp", {"algo": "dpp", "status": "intractable", "seeds": 2,
+                                      "reason": "531441 features need 2.3 TB",
+                                      "feature_count": 531441, "dual_size": 30000,
+                                      "dual_bytes": 2.1e10, "device": "cpu: test"})
+    _fake_run(out_root / "arm4-klspi", {**base, "algo": "kdpp", "dictionary_size": [5, 6]})
+    proc = reproduce("--report-only", "--out-root", str(out_root), "--docs", str(docs))
+    assert proc.returncode == 0, proc.stderr
+    md = (docs / "results.md").read_text()
+    assert md.startswith("# Results") and md.count(BEGIN) == 1
+    rows = table_rows(md, "arm4")
+    assert rows["LSPI"][1:6] == ["1/2", "3.0 (3-3)", "-2.25", "531441 primal; dual basis 410",
+                                 "1.5 (2)"]
+    assert rows["LSPI"][6] == "1.5 GB (host RSS)"
+    assert rows["DPP"][1] == "intractable: 531441 features need 2.3 TB"
+    assert rows["DPP"][4] == "531441 primal; dual basis 30000"
+    assert rows["DPP"][6] == "about 21 GB needed (dual system, estimated)"
+    assert rows["KLSPI"][1].startswith("failed: summary.json reports algo 'kdpp'")
+    assert rows["KDPP"][1] == "not run"
+    assert "531441 RBFs" in rows["DPP"][7] and rows["DPP"][8] == ""
+    assert "- machine: cpu: test" in md
+    assert is_png(docs / "repro_learning_curves.png") and is_png(docs / "repro_dictionary_size.png")
+
+
+def test_command_line_errors():
+    for args, message in ((["--only", "arm100"], "needs --stretch"),
+                          (["--only", "arm7"], "unknown arm7"), (["--algos", "ppo"], "unknown ppo"),
+                          (["--seeds", "0"], "--seeds must be >= 1")):
+        proc = reproduce(*args, "--report-only", timeout=60)
+        assert proc.returncode == 2 and message in proc.stderr, (args, proc.stderr)
+
+
+def test_a_run_past_its_timeout_is_recorded_as_failed(tmp_path):
+    pytest.importorskip("matplotlib")
+    proc = reproduce("--only", "arm10_10x50", "--algos", "kdpp", "--timeout", "0.5", *TINY,
+                     "--out-root", str(tmp_path / "runs"), "--docs", str(tmp_path / "docs"))
+    assert proc.returncode == 0, proc.stderr
+    record = json.loads((tmp_path / "runs" / "arm10_10x50-kdpp" / "reproduce.json").read_text())
+    assert record["status"] == "failed" and record["reason"] == "timed out after 0.5 s"
+    assert "timed out after 0.5 s" in (tmp_path / "docs" / "results.md").read_text()
