@@ -37,9 +37,9 @@ def write(tmp_path, text, name="c.toml"):
 @pytest.mark.parametrize("configs", sorted((ROOT / "configs").glob("*.toml")), ids=lambda p: p.name)
 def test_shipped_configs_are_valid(configs):
     cfg = load_config(configs)
-    # the paper's settings (arm4 uses eta = 1e-3, measured and explained in its config)
+    # the paper's settings (arm4 and arm20 use eta = 1e-3, measured and explained in their configs)
     assert cfg.kdpp.gamma == 0.95 and cfg.kdpp.sigma == 0.01
-    assert cfg.kdpp.eta == (1e-3 if configs.name == "arm4.toml" else 1e-4)
+    assert cfg.kdpp.eta == (1e-3 if configs.name in ("arm4.toml", "arm20.toml") else 1e-4)
     assert cfg.kdpp.tol == 1e-4
     if cfg.env_name == "arm":  # the README's length-scale rule l_s = 0.75 sqrt(N)
         n = cfg.env["num_joints"]

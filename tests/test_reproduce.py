@@ -55,6 +55,17 @@ def without_section(md: str) -> str:
     return md[:start] + md[end:]
 
 
+def outside_markers(md: str) -> tuple[str, str]:
+    return md[:md.index(BEGIN)], md[md.index(END):]
+
+
+def unchanged_but_the_section(md: str, original: str) -> bool:
+    """Only the generated block differs from ``original`` (which may not have the section yet)."""
+    if BEGIN in original:
+        return outside_markers(md) == outside_markers(original)
+    return without_section(md) == original
+
+
 def is_png(path: Path) -> bool:
     return path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
@@ -102,7 +113,7 @@ def test_reproduce_grid(tmp_path):
     md = (docs / "results.md").read_text()
     assert md.count(BEGIN) == md.count(END) == md.count(TITLE) == 1
     assert md.index(TITLE) < md.index("## The hand")
-    assert without_section(md) == original  # nothing else in the file changed
+    assert unchanged_but_the_section(md, original)  # nothing else in the file changed
     assert table_rows(md, "arm4")["KDPP"][1].startswith(
         "failed: kdpp-train: error: kdpp.dictionary_capacity")
     rows = json.loads((out_root / "grid.json").read_text())["rows"]
@@ -126,12 +137,13 @@ def test_reproduce_grid(tmp_path):
     cells = table_rows(md, "arm10_10x50")["KDPP"]
     line = "| " + " | ".join(cells) + " |"
     assert line in md
-    (docs / "results.md").write_text(md.replace(line, line[:-2] + "a note |"))
+    noted = "| " + " | ".join(cells[:-1] + ["a note"]) + " |"  # the "why it differs" cell
+    (docs / "results.md").write_text(md.replace(line, noted))
     again = reproduce("--report-only", *common)
     assert again.returncode == 0, again.stderr
     md2 = (docs / "results.md").read_text()
     assert md2.count(BEGIN) == md2.count(END) == md2.count(TITLE) == 1
-    assert without_section(md2) == original
+    assert unchanged_but_the_section(md2, original)
     assert table_rows(md2, "arm10_10x50")["KDPP"][-1] == "a note"
 
     # a resumed grid reuses a finished run without running it again
