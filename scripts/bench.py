@@ -213,6 +213,7 @@ def hand_like_data(n, ds, num_actions, da, seed):
 
 
 def build_update_inputs(dtype, quick: bool):
+    import jax
     import jax.numpy as jnp
 
     from kdpp_jax.dictionary import empty_dictionary, grow_dictionary
@@ -230,10 +231,11 @@ def build_update_inputs(dtype, quick: bool):
     pool = 0
     # an ALD dictionary of about m_target points from trajectory-like samples
     step = b // 2  # small steps, so the dictionary stops near m_target with room to grow
+    grow = jax.jit(grow_dictionary)  # set-up, not timed: one compilation for every step
     while int(d.count) < m_target and pool < 400:
         s, act, _, _ = hand_like_data(step, ds, a, da, seed=100 + pool)
-        d, _ = grow_dictionary(d, jnp.asarray(s, dtype), codes[act], jnp.ones(step, bool),
-                               params, 1e-4, 1e-6)
+        d, _ = grow(d, jnp.asarray(s, dtype), codes[act], jnp.ones(step, bool), params, 1e-4,
+                    1e-6)
         pool += 1
     s, act, rew, nxt = hand_like_data(n, ds, a, da, seed=1)
     store = empty_store(-(-n // chunk) * chunk, ds, dtype)

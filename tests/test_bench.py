@@ -153,3 +153,34 @@ def test_hand_actions():
     assert a.min() >= 0 and a.max() < NUM_ACTIONS
     assert list(a[0]) == unscrew_script(2)[:8]
     np.testing.assert_array_equal(a, bench_envs.hand_actions(5, 8, seed=3))
+
+
+# ------------------------------------------------------------------------------------------------
+# scripts/bench.py: the preference and learning-update benchmarks at toy sizes
+
+
+def test_preference_bench_rows_and_errors(x64):
+    """Every variant runs, and float32 errors against the float64 reference are small but real."""
+    import bench
+
+    ceilings = {f"matmul_{d}_{p}": 1e11 for d in ("float32", "float64")
+                for p in bench.PRECISIONS} | {"exp_per_s": 1e9, "bandwidth_bytes_per_s": 1e10}
+    rows = bench.bench_preferences([("toy", 40, 9, 30, 4, 2)], ceilings, quick=True)
+    forms = {(r["form"], r["dtype"], r["precision"]) for r in rows}
+    assert ("factored", "float64", "highest") in forms and ("direct", "float32", "highest") in forms
+    for r in rows:
+        assert r["seconds"] > 0 and r["floor_s"] > 0 and 0 < r["fraction_of_floor"]
+        assert r["rel_err_vs_float64"] < 1e-5  # true float32 on the CPU at every precision
+    assert all(r["rel_err_vs_float64"] > 1e-10 for r in rows if r["dtype"] == "float32")
+    # the floor counts what it says: 2 N M (ds + A) matmul FLOPs for the factored form
+    factored = next(r for r in rows if r["form"] == "factored")
+    assert factored["flops"] == 2.0 * 40 * 30 * (4 + 9)
+
+
+def test_floor_is_the_slowest_resource():
+    import bench
+
+    c = {"exp_per_s": 1e9, "bandwidth_bytes_per_s": 1e10}
+    assert bench.floor_seconds(1e12, 1e6, 1e6, 1e12, c) == pytest.approx(1.0)  # matmul-bound
+    assert bench.floor_seconds(1e6, 1e9, 1e6, 1e12, c) == pytest.approx(1.0)  # exp-bound
+    assert bench.floor_seconds(1e6, 1e6, 1e10, 1e12, c) == pytest.approx(1.0)  # memory-bound
