@@ -5,6 +5,22 @@ import numpy as np
 import pytest
 
 
+#: a tiny 2-DOF arm config, for command-line and config tests
+TINY_TOML = """
+[env]
+name = "arm"
+num_joints = 2
+
+[kdpp]
+num_trajectories = 3
+steps_per_trajectory = 8
+test_steps = 8
+max_iterations = 2
+dictionary_capacity = 64
+chunk_size = 32
+"""
+
+
 def enable_x64():
     """float64 context manager across jax versions (``jax.enable_x64`` in newer releases)."""
     ctx = getattr(jax, "enable_x64", None)

@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import enable_x64
+from conftest import TINY_TOML, enable_x64
 
 from envs.arm import PlanarArm
 from kdpp_jax.baselines import (
@@ -329,19 +329,6 @@ def test_klspi_at_gamma_zero_is_kdpp_regression(x64, rng):
 
 TINY_KDPP = dict(num_trajectories=3, steps_per_trajectory=8, test_steps=8, max_iterations=2,
                  dictionary_capacity=64, chunk_size=32)
-TINY_TOML = """
-[env]
-name = "arm"
-num_joints = 2
-
-[kdpp]
-num_trajectories = 3
-steps_per_trajectory = 8
-test_steps = 8
-max_iterations = 2
-dictionary_capacity = 64
-chunk_size = 32
-"""
 ALGO = AlgoConfig(policy_iterations=2)
 
 

@@ -8,24 +8,13 @@ from pathlib import Path
 
 import pytest
 
+from conftest import TINY_TOML
 from kdpp_jax.config import ConfigError, load_config, parse_override
 from kdpp_jax.train import main
 
 ROOT = Path(__file__).resolve().parents[1]
 
-TINY = """
-[env]
-name = "arm"
-num_joints = 2
-
-[kdpp]
-num_trajectories = 3
-steps_per_trajectory = 8
-test_steps = 8
-max_iterations = 2
-dictionary_capacity = 64
-chunk_size = 32
-"""
+TINY = TINY_TOML
 
 
 def write(tmp_path, text, name="c.toml"):

@@ -236,13 +236,10 @@ def dual_kernel_matvec(store: SampleStore, c, state_kernel: Callable, action_tab
 # Learners
 
 
-class DualGridLearner:
-    """Static structure shared by the dual grid-feature learners (DPP, LSPI): the RBF grid, the
-    action table, the feature count and the memory check. Subclasses define ``iteration``."""
-
-    name = "dual"
-    #: seeds run one after another in one program (the N x N temporaries are GBs per seed)
-    seed_batching = "map"
+class BaselineLearner:
+    """What every baseline learner holds, as KDPP's :class:`kdpp_jax.learner.Learner` does: the
+    env, the settings, the action table and a trace counter. Subclasses define ``init`` and
+    ``iteration``."""
 
     def __init__(self, env: Any, config: LearnerConfig, algo, precision=HIGHEST,
                  dtype=jnp.float32):
@@ -253,6 +250,21 @@ class DualGridLearner:
         self.dtype = jnp.dtype(dtype)
         self.action_codes = jnp.asarray(env.action_codes, self.dtype)
         self.state_dim = int(env.observation_size)
+        #: incremented each time ``iteration`` is traced (a retracing guard for tests)
+        self.trace_count = 0
+
+
+class DualGridLearner(BaselineLearner):
+    """Static structure shared by the dual grid-feature learners (DPP, LSPI): the RBF grid, the
+    action table, the feature count and the memory check. Subclasses define ``iteration``."""
+
+    name = "dual"
+    #: seeds run one after another in one program (the N x N temporaries are GBs per seed)
+    seed_batching = "map"
+
+    def __init__(self, env: Any, config: LearnerConfig, algo, precision=HIGHEST,
+                 dtype=jnp.float32):
+        super().__init__(env, config, algo, precision, dtype)
         num_actions, action_dim = self.action_codes.shape
         self.action_features = resolve_action_features(algo.action_features, num_actions,
                                                        action_dim)
@@ -269,8 +281,6 @@ class DualGridLearner:
             self.dtype.itemsize, algo.max_dual_gb)
         self.action_table = action_table_gram(self.action_codes, self.action_features,
                                               self.action_grid, precision)  # (A, A)
-        #: incremented each time ``iteration`` is traced (a retracing guard for tests)
-        self.trace_count = 0
 
     def init(self, **hyper_overrides) -> DualState:
         """The state before iteration 0; keyword arguments override hyperparameters."""

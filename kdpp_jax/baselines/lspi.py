@@ -62,6 +62,7 @@ import jax.numpy as jnp
 from jax.scipy.linalg import solve_triangular
 
 from kdpp_jax.baselines.dpp_linear import (
+    BaselineLearner,
     DualGridLearner,
     DualState,
     collect_samples,
@@ -318,7 +319,7 @@ def kernel_bellman_residual(d: Dictionary, w, store: SampleStore, action_codes, 
         w.dtype)
 
 
-class KlspiLearner:
+class KlspiLearner(BaselineLearner):
     """KLSPI (Xu, Hu & Lu 2007): LSPI on the kernel features of an ALD dictionary grown exactly as
     in KDPP (same kernel, same ``tol``, same code); see the module docstring.
 
@@ -330,15 +331,8 @@ class KlspiLearner:
 
     def __init__(self, env: Any, config: LearnerConfig, algo, precision=HIGHEST,
                  dtype=jnp.float32):
-        self.env = env
-        self.config = config
-        self.algo = algo
-        self.precision = precision
-        self.dtype = jnp.dtype(dtype)
-        self.action_codes = jnp.asarray(env.action_codes, self.dtype)
-        self.state_dim = int(env.observation_size)
+        super().__init__(env, config, algo, precision, dtype)
         self.feature_count = int(config.dictionary_capacity)
-        self.trace_count = 0
 
     def init(self, **hyper_overrides) -> KlspiState:
         c = self.config
