@@ -292,21 +292,30 @@ class Learner:
         out = rollout(self.env, policy, key, 1, self.config.test_steps)
         return jax.tree_util.tree_map(lambda x: x[0], out)
 
-    def _on_mesh(self, f, state):
-        """Wraps ``f(state, key)`` in one ``shard_map`` over the mesh: the sample store split by
-        blocks, everything else replicated."""
-        data, rep = jax.sharding.PartitionSpec(DATA_AXIS), jax.sharding.PartitionSpec()
+    @property
+    def seed_batching(self) -> str:
+        """How :func:`kdpp_jax.train.run_batched` runs several seeds in one program: vmapped, or on
+        a mesh one after another (``lax.map``), each iteration spread over the devices. A mesh is
+        for problems that outgrow one device, and XLA's CPU runtime deadlocks on the collectives
+        of a vmapped ``shard_map`` with data-dependent loops (seen with jax 0.10)."""
+        return "vmap" if self.mesh is None else "map"
+
+    def _state_specs(self, state: LearnerState, batched: bool):
+        """Partition specs of a state on the mesh: the sample store split by blocks, everything
+        else replicated (``batched``: with a leading seed axis)."""
+        data = jax.sharding.PartitionSpec(*((None,) if batched else ()), DATA_AXIS)
+        rep = jax.sharding.PartitionSpec()
         spec = jax.tree_util.tree_map(lambda _: rep, state)
-        spec = spec._replace(samples=SampleStore(data, data, data, data, rep))
-        # check_vma=False: env resets may ignore their key (invariant carries that turn varying)
-        return jax.shard_map(f, mesh=self.mesh, in_specs=(spec, rep), out_specs=(spec, rep),
-                             check_vma=False)
+        return spec._replace(samples=SampleStore(data, data, data, data, rep))
 
     def iteration(self, state: LearnerState, key: jax.Array):
         """One iteration of Algorithm 1; returns ``(new_state, metrics)`` (scalars)."""
         if self.mesh is None:
             return self._iteration(state, key)
-        return self._on_mesh(self._iteration, state)(state, key)
+        spec, rep = self._state_specs(state, batched=False), jax.sharding.PartitionSpec()
+        # check_vma=False: env resets may ignore their key (invariant carries that turn varying)
+        return jax.shard_map(self._iteration, mesh=self.mesh, in_specs=(spec, rep),
+                             out_specs=(spec, rep), check_vma=False)(state, key)
 
     def place(self, states: LearnerState, batched: bool = True) -> LearnerState:
         """Puts (a batch of) states where the sharded iteration keeps them: store blocks on
@@ -314,30 +323,11 @@ class Learner:
         saves a second compilation when the iteration's own output comes back in."""
         if self.mesh is None:
             return states
-        lead = (None,) if batched else ()
-        named = lambda *spec: jax.sharding.NamedSharding(  # noqa: E731
-            self.mesh, jax.sharding.PartitionSpec(*spec))
-        shardings = jax.tree_util.tree_map(lambda _: named(), states)
-        data = named(*lead, DATA_AXIS)
-        shardings = shardings._replace(samples=SampleStore(data, data, data, data, named()))
+        specs = self._state_specs(states, batched)
+        shardings = jax.tree_util.tree_map(
+            lambda spec: jax.sharding.NamedSharding(self.mesh, spec), specs,
+            is_leaf=lambda x: isinstance(x, jax.sharding.PartitionSpec))
         return jax.device_put(states, shardings)
-
-    def batched_iteration(self, states: LearnerState, keys: jax.Array, active: jax.Array):
-        """``iteration`` over a leading axis of independent learners (seeds, settings), in one
-        program; a learner with ``active`` false keeps its state (frozen after success).
-
-        Without a mesh the learners are vmapped. On a mesh they run one after another
-        (``lax.map``), each iteration spread over the devices: a mesh is for problems that
-        outgrow one device, and XLA's CPU runtime deadlocks on the collectives of a vmapped
-        ``shard_map`` with data-dependent loops (seen with jax 0.10)."""
-
-        def one(state, key, act):
-            new, metrics = self.iteration(state, key)
-            return jax.tree_util.tree_map(lambda n, o: jnp.where(act, n, o), new, state), metrics
-
-        if self.mesh is None:
-            return jax.vmap(one)(states, keys, active)
-        return jax.lax.map(lambda x: one(*x), (states, keys, active))
 
     def _iteration(self, state: LearnerState, key: jax.Array):
         self.trace_count += 1

@@ -141,13 +141,12 @@ def run_batched(learner, state, seed_keys, max_iterations: int, on_iteration=Non
 
     if getattr(learner, "seed_batching", "vmap") == "map":
         # one seed after another inside the program: the DPP/LSPI baselines' N x N temporaries
-        # are GBs per seed, so vmapping B of them would need B times the memory
+        # are GBs per seed, and KDPP on a mesh spreads each seed's iteration over the devices
         step = jax.jit(lambda s, k, a: jax.lax.map(lambda x: masked_iteration(*x), (s, k, a)))
-    elif hasattr(learner, "batched_iteration"):  # KDPP: vmapped, or over a mesh
-        step = jax.jit(learner.batched_iteration)
-        state = learner.place(state)
     else:
         step = jax.jit(jax.vmap(masked_iteration))
+    if hasattr(learner, "place"):  # a sharded learner's state starts where it will stay
+        state = learner.place(state)
     b = seed_keys.shape[0]
     success_at = [None] * b if success_at is None else list(success_at)
     for t in range(start_iteration, max_iterations):

@@ -285,20 +285,21 @@ def bench_update(quick: bool) -> list[dict]:
             new_alpha, _ = solve(d.chol, eqs)
             return new_alpha, d.count, info.added
 
+        targets_jit, update_jit = jax.jit(targets_and_equations), jax.jit(update)
+        eqs_now = targets_jit(x["d"], alpha, x["store"])[0]
         parts = {
-            "targets+normal equations": (jax.jit(targets_and_equations), (x["d"], alpha, x["store"])),
+            "targets+normal equations": (targets_jit, (x["d"], alpha, x["store"])),
             "dictionary growth": (jax.jit(growth), (x["d"], x["cand"])),
+            "solve": (jax.jit(solve), (x["d"].chol, eqs_now)),
+            "whole update": (update_jit, (x["d"], alpha, x["store"], x["cand"])),
         }
-        eqs_now = jax.jit(targets_and_equations)(x["d"], alpha, x["store"])[0]
-        parts["solve"] = (jax.jit(solve), (x["d"].chol, eqs_now))
-        parts["whole update"] = (jax.jit(update), (x["d"], alpha, x["store"], x["cand"]))
         name = jnp.dtype(dtype).name
         for part, (f, args) in parts.items():
             t, first = timeit(f, *args, repeats=10, budget_s=20.0)
             rows.append(dict(bench="update", dtype=name, part=part, seconds=t,
                              first_call_s=first, **x["sizes"]))
             print(f"  update {name} {part:26s} {t * 1e3:9.2f} ms", file=sys.stderr, flush=True)
-        new_alpha, count, added = jax.jit(update)(x["d"], alpha, x["store"], x["cand"])
+        new_alpha, count, added = update_jit(x["d"], alpha, x["store"], x["cand"])
         results[name] = dict(alpha=np.asarray(new_alpha, np.float64), count=int(count),
                              added=int(added), eqs=jax.device_get(eqs_now))
     # float32 errors against float64, on the quantities that matter
@@ -433,7 +434,6 @@ def main(argv=None) -> int:
     p.add_argument("--e2e-seeds", default="1,10")
     p.add_argument("--e2e-set", action="append", default=[], metavar="CONFIG:SECTION.KEY=VALUE",
                    help="an override for one e2e config, e.g. hand:kdpp.max_iterations=4")
-    p.add_argument("--x64", action="store_true", default=True)
     args = p.parse_args(argv)
     parts = set(args.parts.split(","))
     unknown = parts - {"ceilings", "prefs", "update", "envs", "e2e"}
