@@ -23,6 +23,8 @@ rejected sample costs O(B) rather than a triangular solve against the whole buff
 
 from __future__ import annotations
 
+import functools
+import warnings
 from typing import NamedTuple
 
 import jax
@@ -81,6 +83,93 @@ def ald_novelty(d: Dictionary, s, a, params: KernelParams, precision=HIGHEST) ->
     return 1.0 - jnp.sum(proj * proj, axis=0)
 
 
+#: candidates per block of :func:`grow_dictionary` (a power of two, for the GPU kernel)
+GROWTH_BLOCK = 32
+
+
+def block_ald(s, offered, scalars):
+    """In-order ALD on one block of candidates, given their conditional kernel ``s`` (b x b).
+
+    Candidate i (in order) is added when it is offered and either its conditional novelty
+    ``s_ii`` (given every point added before it, the block's earlier ones included) exceeds TOL or
+    the dictionary is still empty, and the buffer has room; an addition is one right-looking
+    Cholesky step on ``s``. Written with masks and reductions only (no dynamic indexing), so the
+    same function is the body of the GPU kernel (:func:`block_ald_pallas`) and plain XLA code.
+
+    Args:
+      s: ``(b, b)`` conditional kernel of the block's candidates.
+      offered: ``(b,)`` 1.0 where the candidate is offered (valid, not pre-rejected), else 0.0.
+      scalars: ``(max(b, 4),)``: ``[TOL, jitter, room (additions the buffer still takes), empty (1.0 if
+        no point was added yet), 0, ...]``.
+    Returns:
+      ``lb`` (b x b lower): column i is the new Cholesky column of an added candidate i (diagonal:
+      the jittered pivot ``sqrt(s_ii + jitter)``) and ``e_i`` otherwise; ``flags`` (b,): 1.0 added,
+      2.0 novel but refused because the buffer is full, 0.0 rejected.
+    """
+    b = s.shape[0]
+    idx = jax.lax.broadcasted_iota(jnp.int32, (b,), 0)
+    cols = jax.lax.broadcasted_iota(jnp.int32, (b, b), 1)
+    pick = lambda v, i: jnp.sum(jnp.where(idx == i, v, 0.0))  # noqa: E731  v[i]
+    sidx = jax.lax.broadcasted_iota(jnp.int32, scalars.shape, 0)
+    tol, jitter, room, empty0 = (jnp.sum(jnp.where(sidx == k, scalars, 0.0)) for k in range(4))
+
+    # (selects only, no bool-to-float conversions: the Triton lowering mistypes those)
+    def step(i, carry):
+        sw, lb, flags, added, empty = carry
+        col = jnp.sum(jnp.where(cols == i, sw, 0.0), axis=1)  # sw[:, i]
+        novelty = pick(col, i)
+        novel = (pick(offered, i) > 0.5) & ((novelty > tol) | (empty > 0.5))
+        take = novel & (added < room)
+        pivot = jnp.sqrt(jnp.maximum(novelty + jitter, jitter))
+        off = jnp.where((idx > i) & take, col / pivot, 0.0)
+        new_col = off + jnp.where(idx == i, jnp.where(take, pivot, 1.0), 0.0)
+        lb = jnp.where(cols == i, new_col[:, None], lb)
+        sw = sw - off[:, None] * off[None, :]
+        flag = jnp.where(take, 1.0, jnp.where(novel, 2.0, 0.0))
+        flags = jnp.where(idx == i, flag, flags)
+        return sw, lb, flags, jnp.where(take, added + 1.0, added), jnp.where(take, 0.0, empty)
+
+    zero = jnp.zeros((), s.dtype)
+    init = (s, jnp.zeros_like(s), jnp.zeros((b,), s.dtype), zero, empty0)
+    _, lb, flags, _, _ = jax.lax.fori_loop(0, b, step, init)
+    return lb, flags
+
+
+def block_ald_pallas(s, offered, scalars, interpret: bool = False):
+    """:func:`block_ald` as one GPU kernel (Pallas): the block's b sequential steps run on chip
+    instead of as b rounds of XLA kernels, each bound by launch latency."""
+    from jax.experimental import pallas as pl
+
+    def kernel(s_ref, offered_ref, scalars_ref, lb_ref, flags_ref):
+        lb, flags = block_ald(s_ref[...], offered_ref[...], scalars_ref[...])
+        lb_ref[...] = lb
+        flags_ref[...] = flags
+
+    b = s.shape[0]
+    out = (jax.ShapeDtypeStruct((b, b), s.dtype), jax.ShapeDtypeStruct((b,), s.dtype))
+    return pl.pallas_call(kernel, out_shape=out, interpret=interpret)(s, offered, scalars)
+
+
+@functools.lru_cache(maxsize=None)
+def _pallas_works(dtype_name: str) -> bool:
+    """Whether :func:`block_ald_pallas` compiles and runs here (probed once per dtype)."""
+    try:
+        b = GROWTH_BLOCK
+        s = jnp.eye(b, dtype=dtype_name)
+        lb, _ = jax.jit(block_ald_pallas)(s, jnp.ones((b,), dtype_name), jnp.zeros((b,), dtype_name))
+        return bool(jnp.all(jnp.isfinite(lb)))
+    except Exception as e:  # noqa: BLE001 - any lowering failure means: use the XLA form
+        warnings.warn(f"the Pallas growth kernel does not run here ({type(e).__name__}); "
+                      "using the XLA form", RuntimeWarning, stacklevel=3)
+        return False
+
+
+def _default_inner(dtype) -> str:
+    if jax.default_backend() == "gpu" and _pallas_works(jnp.dtype(dtype).name):
+        return "pallas"
+    return "xla"
+
+
 def grow_dictionary(
     d: Dictionary,
     s: jax.Array,
@@ -90,6 +179,8 @@ def grow_dictionary(
     tol,
     jitter=1e-6,
     precision=HIGHEST,
+    block: int = GROWTH_BLOCK,
+    inner: str | None = None,
 ) -> tuple[Dictionary, GrowthInfo]:
     """Algorithm 1 lines 7-15: offers samples to the dictionary in order.
 
@@ -97,15 +188,17 @@ def grow_dictionary(
     and the buffer has room. When the buffer is full, novel samples are counted in
     ``GrowthInfo.rejected_full`` and nothing else changes.
 
-    The pass is exact and costs O(B) per rejected sample and O(B^2) per added one (B = batch):
+    The result is exactly that of the sequential loop (tested against it), computed in blocks:
 
-    1. Against the dictionary at the start of the pass (fixed during it), every candidate's
-       projection ``P0 = L0^-1 k_M`` and novelty come from one batched triangular solve.
-    2. What remains is ALD on the candidates under the conditional kernel
-       ``R = K_BB - P0^T P0``; its Cholesky rows are built as points are added (an in-order
-       incomplete Cholesky), and each addition lowers every later candidate's novelty by the
-       square of its new coefficient. Novelty only falls, so the next candidate to add is simply the
-       next one in order still above ``tol``: a rejected candidate costs nothing more.
+    1. Against the dictionary at the start of the pass, every candidate's projection
+       ``P0 = L0^-1 k_M`` and novelty come from one batched triangular solve. Novelty only falls as
+       the dictionary grows, so a candidate already at or below ``tol`` is rejected here; the
+       survivors keep their order and go first.
+    2. What remains is ALD on the survivors under the conditional kernel ``R = K_BB - P0^T P0``,
+       an in-order incomplete Cholesky. Blocks of ``block`` survivors are taken in turn: the
+       block's conditional kernel given every point added so far is one matmul, its sequential
+       pass is :func:`block_ald` (one kernel on the GPU), and the added points' rows over all later
+       candidates are one triangular solve.
     3. The added rows ``[P0^T, Lambda^T]`` are written into the global factor in one scatter.
 
     Args:
@@ -116,54 +209,85 @@ def grow_dictionary(
       params: kernel length scales.
       tol: the ALD threshold TOL.
       jitter: diagonal jitter of the Cholesky factor.
+      block: survivors per block (static).
+      inner: ``"pallas"`` (the default on GPU, if the kernel compiles there; probed once) or
+        ``"xla"`` (elsewhere) for the in-block pass; ``"interpret"`` runs the Pallas kernel in
+        the interpreter (tests).
     Returns:
       The grown dictionary and a :class:`GrowthInfo`.
     """
+    inner = _default_inner(d.chol.dtype) if inner is None else inner
+    if inner not in ("pallas", "xla", "interpret"):
+        raise ValueError(f"inner must be 'pallas', 'xla' or 'interpret', got {inner!r}")
+    if block < 1 or block & (block - 1):
+        raise ValueError(f"block must be a power of two, got {block}")
     s, a, valid = jnp.asarray(s, d.states.dtype), jnp.asarray(a, d.actions.dtype), jnp.asarray(valid)
+    dtype = d.chol.dtype
     b, c = s.shape[0], d.capacity
     count0 = d.count
     k0 = dictionary_kernel(d, s, a, params, precision)  # (B, C)
     p0 = solve_triangular(d.chol, k0.T, lower=True)  # (C, B), zero rows past count0
-    kbb = product_gram(s, a, s, a, params, precision)  # (B, B)
-    residual = kbb - jnp.matmul(p0.T, p0, precision=precision)  # conditional kernel R
     novelty0 = 1.0 - jnp.sum(p0 * p0, axis=0)
-    index = jnp.arange(b)
-
-    def next_candidate(novelty, last, n):
-        eligible = valid & (index > last) & ((novelty > tol) | (count0 + n == 0))
-        return jnp.argmax(eligible).astype(jnp.int32), jnp.any(eligible)
-
-    def cond(carry):
-        _, _, last, n, _ = carry
-        _, found = next_candidate(carry[1], last, n)
-        return found & (count0 + n < c)
+    survive = valid & ((novelty0 > tol) | (count0 == 0))
+    # survivors first, in order; padded to whole blocks with candidates that are never offered
+    nb = -(-b // block)
+    bp = nb * block
+    perm = jnp.argsort(~survive, stable=True).astype(jnp.int32)
+    perm = jnp.concatenate([perm, jnp.full((bp - b,), b, jnp.int32)])  # b: a padding slot
+    real = perm < b
+    pc = jnp.take(p0, perm, axis=1, mode="fill", fill_value=0.0)  # (C, Bp)
+    sc = jnp.take(s, perm, axis=0, mode="fill", fill_value=0.0)
+    ac = jnp.take(a, perm, axis=0, mode="fill", fill_value=0.0)
+    offered = jnp.take(survive, perm, mode="fill", fill_value=False)
+    kbb = jnp.where(real[:, None] & real[None, :], product_gram(sc, ac, sc, ac, params, precision),
+                    0.0)
+    residual = kbb - jnp.matmul(pc.T, pc, precision=precision)  # conditional kernel R (Bp, Bp)
+    survivors = jnp.sum(survive).astype(jnp.int32)
+    pallas = inner in ("pallas", "interpret")
 
     def body(carry):
-        lam, novelty, last, n, order = carry
-        j, _ = next_candidate(novelty, last, n)
-        pivot = jnp.sqrt(jnp.maximum(novelty[j] + jitter, jitter))
-        row = (residual[j] - jnp.matmul(lam[:, j], lam, precision=precision)) / pivot  # (B,)
-        row = row.at[j].set(pivot)
-        lam = lam.at[n].set(row)
-        novelty = novelty - jnp.where(index > j, row * row, 0.0)
-        return lam, novelty, j, n + 1, order.at[n].set(j)
+        k, lam, order, n, full = carry
+        start = k * block
+        lam_b = jax.lax.dynamic_slice_in_dim(lam, start, block, axis=1)  # (Bp, b)
+        t = jax.lax.dynamic_slice_in_dim(residual, start, block, axis=0) - jnp.matmul(
+            lam_b.T, lam, precision=precision)  # (b, Bp): conditional covariances of the block
+        sblk = jax.lax.dynamic_slice_in_dim(t, start, block, axis=1)
+        off = jax.lax.dynamic_slice_in_dim(offered, start, block).astype(dtype)
+        room = (c - count0 - n).astype(dtype)
+        empty = jnp.where(count0 + n == 0, 1.0, 0.0).astype(dtype)
+        scalars = jnp.zeros((max(block, 4),), dtype).at[:4].set(
+            jnp.stack([jnp.asarray(tol, dtype), jnp.asarray(jitter, dtype), room, empty]))
+        if pallas:
+            lb, flags = block_ald_pallas(sblk, off, scalars, interpret=inner == "interpret")
+        else:
+            lb, flags = block_ald(sblk, off, scalars)
+        took = flags == 1.0
+        rows = solve_triangular(lb, t, lower=True)  # (b, Bp): the added points' rows
+        cols = start + jnp.arange(block, dtype=jnp.int32)
+        rows = jnp.where(jnp.arange(bp)[None, :] == cols[:, None], jnp.diag(lb)[:, None], rows)
+        rows = jnp.where(took[:, None], rows, 0.0)
+        pos = jnp.where(took, n + jnp.cumsum(took).astype(jnp.int32) - 1, bp)  # out of range: dropped
+        lam = lam.at[pos].set(rows, mode="drop")
+        order = order.at[pos].set(cols, mode="drop")
+        added = jnp.sum(took).astype(jnp.int32)
+        return k + 1, lam, order, n + added, full + jnp.sum(flags == 2.0).astype(jnp.int32)
 
-    init = (jnp.zeros((b, b), d.chol.dtype), novelty0, jnp.array(-1, jnp.int32), jnp.zeros((), jnp.int32),
-            jnp.zeros((b,), jnp.int32))
-    lam, novelty, last, added, order = jax.lax.while_loop(cond, body, init)
-    # Novel samples left over once the buffer is full (none if it is not full).
-    rejected_full = jnp.sum(valid & (index > last) & (novelty > tol)).astype(jnp.int32)
+    init = (jnp.zeros((), jnp.int32), jnp.zeros((bp, bp), dtype), jnp.zeros((bp,), jnp.int32),
+            jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
+    _, lam, order, added, rejected_full = jax.lax.while_loop(
+        lambda carry: carry[0] * block < survivors, body, init)
 
     # Rows count0 + m (m < added) of the grown factor: [P0[:, order[m]]^T | lam[:m+1, order[m]]].
-    m = jnp.arange(b)
-    new_part = jnp.where(m[None, :] <= m[:, None], lam[:, order].T, 0.0)  # (B, B) lower
-    rows = p0[:, order].T  # (B, C), zero past count0
+    m = jnp.arange(bp)
+    new_part = jnp.where(m[None, :] <= m[:, None], lam[:, order].T, 0.0)  # (Bp, Bp) lower
+    rows = pc[:, order].T  # (Bp, C), zero past count0
     cols = count0 + m  # column of each new point
     rows = rows.at[m[:, None], cols[None, :]].add(new_part, mode="drop")
     targets = jnp.where(m < added, count0 + m, c)  # out of range: dropped
+    src = perm[order]
     new = Dictionary(
-        states=d.states.at[targets].set(s[order], mode="drop"),
-        actions=d.actions.at[targets].set(a[order], mode="drop"),
+        states=d.states.at[targets].set(jnp.take(s, src, axis=0, mode="clip"), mode="drop"),
+        actions=d.actions.at[targets].set(jnp.take(a, src, axis=0, mode="clip"), mode="drop"),
         chol=d.chol.at[targets].set(rows, mode="drop"),
         count=count0 + added,
     )

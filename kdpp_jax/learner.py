@@ -9,7 +9,9 @@ pass of Algorithm 1 for iteration t = ``state.iteration``:
    alpha = 0, so Psi_t is unchanged by growth);
 3. lines 16-20: DPP targets (Eq. 9) for every stored sample of every iteration l = 0..t, then the
    sparse solve for alpha_{t+1} (:mod:`kdpp_jax.regression`); repeated ``sweeps`` times
-   (the paper: 1);
+   (the paper: 1). The system matrix ``P P^T`` of that solve depends on the samples and the
+   dictionary only, both of which grow by appending, so it is kept in the state and updated
+   (:mod:`kdpp_jax.gram`); each sweep recomputes only the targets.
 4. a greedy test rollout with Psi_{t+1}, judged by the environment's ``success``.
 
 All shapes are static (padded dictionary, padded sample store), so the function compiles once. A
@@ -23,16 +25,29 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax.scipy.linalg import solve_triangular
 
 from kdpp_jax.dictionary import Dictionary, empty_dictionary, grow_dictionary
 from kdpp_jax.dpp import dpp_target
-from kdpp_jax.kernels import HIGHEST, KernelParams, action_gram, state_gram
+from kdpp_jax.gram import (
+    extend_gram,
+    fold_chunks,
+    masked_action_gram,
+    sample_kernel,
+    store_chunk,
+    stored_gram,
+)
+from kdpp_jax.kernels import HIGHEST, KernelParams, state_gram
+from kdpp_jax.platform import batched_lapack_can_deadlock
 from kdpp_jax.preferences import action_weights, preferences_from_weights
 from kdpp_jax.regression import (
+    NormalEquations,
     add_normal_equations,
+    dual_weights,
+    factor_system,
     normal_equations,
     relative_fit_residual,
-    solve_dual_weights,
+    whitened_gram,
     zero_normal_equations,
 )
 from kdpp_jax.rollout import Transitions, greedy_policy, rollout, rollout_from_keys, softmax_policy
@@ -108,10 +123,54 @@ class LearnerState(NamedTuple):
     dictionary: Dictionary
     alpha: jax.Array  # (C,) dual weights of Psi_t, 0 on padding
     samples: SampleStore
+    gram: jax.Array  # (C, C) P P^T over the stored samples (kdpp_jax.gram)
     iteration: jax.Array  # () int32, t of the next iteration
     rejected_full: jax.Array  # () int32, novel samples refused by a full dictionary, cumulative
     dropped_samples: jax.Array  # () int32, transitions refused by a full sample store, cumulative
     hyper: Hyperparameters
+
+
+def _chunk_targets(d: Dictionary, w, ka, store: SampleStore, i, action_codes, params, gamma, eta,
+                   chunk_size: int, precision):
+    """Lines 16-19 on chunk i of the store: ``(y, knm)``, the DPP targets (Eq. 9, zero on padding)
+    and the chunk's kernel against the dictionary."""
+    obs, act, rew, nxt, valid = store_chunk(store, i, chunk_size)
+    ks = state_gram(obs, d.states, params, precision)  # (c, C)
+    psi_s = jnp.matmul(ks, w.weights.T, precision=precision)  # (c, A)
+    psi_next = preferences_from_weights(nxt, d, w, params, precision)  # (c, A)
+    psi_sa = jnp.take_along_axis(psi_s, act[:, None], axis=1)[:, 0]
+    y = jnp.where(valid, dpp_target(psi_sa, psi_s, psi_next, rew, gamma, eta), 0.0)
+    knm = jnp.where(valid[:, None], ks * ka[act], 0.0)  # (c, C) k([s_n, a_n], x~_m)
+    return y, knm
+
+
+def dpp_targets(
+    d: Dictionary,
+    alpha,
+    store: SampleStore,
+    action_codes,
+    params: KernelParams,
+    gamma,
+    eta,
+    chunk_size: int,
+    precision=HIGHEST,
+):
+    """Lines 16-19, streamed over the chunks of the store that hold samples: the DPP target y_n
+    (Eq. 9) of every stored sample, reduced to ``K_MN y`` (C,) (line 20's right-hand side before
+    whitening). Also returns whether every target was finite and ``y . y`` (a diagnostic)."""
+    w = action_weights(d, alpha, action_codes, params, precision)  # (A, C)
+    ka = masked_action_gram(d, action_codes, params, precision)
+
+    def fn(carry, i):
+        u, finite, sq = carry
+        y, knm = _chunk_targets(d, w, ka, store, i, action_codes, params, gamma, eta, chunk_size,
+                                precision)
+        return (u + jnp.matmul(y, knm, precision=precision), finite & jnp.all(jnp.isfinite(y)),
+                sq + y @ y)
+
+    zero = jnp.zeros((), alpha.dtype)
+    return fold_chunks(store, chunk_size, fn, (jnp.zeros((d.capacity,), alpha.dtype),
+                                               jnp.array(True), zero))
 
 
 def dpp_normal_equations(
@@ -125,42 +184,23 @@ def dpp_normal_equations(
     chunk_size: int,
     precision=HIGHEST,
 ):
-    """Lines 16-19 and the normal equations of line 20, streamed over chunks of the store.
-
-    Only chunks that hold samples are visited (a while loop over ``ceil(count / chunk)`` chunks).
-    Returns the whitened normal equations, whether every target was finite, and the sum of the
-    squared targets (a diagnostic of the preferences' scale).
-    """
-    if store.capacity % chunk_size:
-        raise ValueError(f"store capacity {store.capacity} is not a multiple of chunk {chunk_size}")
+    """Lines 16-19 and the whitened normal equations of line 20 from scratch, streamed over the
+    chunks that hold samples: each chunk's ``P = L^-1 K_MN`` gives both ``P P^T`` and ``P y``, so
+    the two are rounded consistently (the float32 path, and the reference of the float64 one).
+    Returns the equations, whether every target was finite and ``y . y``."""
     w = action_weights(d, alpha, action_codes, params, precision)  # (A, C)
-    ka = jnp.where(d.mask[None, :], action_gram(action_codes, d.actions, params, precision), 0.0)
-    num_chunks = (store.count + chunk_size - 1) // chunk_size
+    ka = masked_action_gram(d, action_codes, params, precision)
 
-    def chunk(i):
-        def sl(x):
-            return jax.lax.dynamic_slice_in_dim(x, i * chunk_size, chunk_size, axis=0)
+    def fn(carry, i):
+        eqs, finite, sq = carry
+        y, knm = _chunk_targets(d, w, ka, store, i, action_codes, params, gamma, eta, chunk_size,
+                                precision)
+        return (add_normal_equations(eqs, normal_equations(d.chol, knm, y, precision)),
+                finite & jnp.all(jnp.isfinite(y)), sq + y @ y)
 
-        obs, act, rew, nxt = sl(store.obs), sl(store.action), sl(store.reward), sl(store.next_obs)
-        valid = i * chunk_size + jnp.arange(chunk_size) < store.count
-        ks = state_gram(obs, d.states, params, precision)  # (c, C)
-        psi_s = jnp.matmul(ks, w.weights.T, precision=precision)  # (c, A)
-        psi_next = preferences_from_weights(nxt, d, w, params, precision)  # (c, A)
-        psi_sa = jnp.take_along_axis(psi_s, act[:, None], axis=1)[:, 0]
-        y = jnp.where(valid, dpp_target(psi_sa, psi_s, psi_next, rew, gamma, eta), 0.0)
-        knm = jnp.where(valid[:, None], ks * ka[act], 0.0)  # (c, C) k([s_n, a_n], x~_m)
-        return normal_equations(d.chol, knm, y, precision), jnp.all(jnp.isfinite(y)), y @ y
-
-    def body(carry):
-        i, eqs, finite, sq = carry
-        eqs_i, finite_i, sq_i = chunk(i)
-        return i + 1, add_normal_equations(eqs, eqs_i), finite & finite_i, sq + sq_i
-
-    zero = jnp.zeros((), alpha.dtype)
-    init = (jnp.zeros((), jnp.int32), zero_normal_equations(d.capacity, alpha.dtype),
-            jnp.array(True), zero)
-    _, eqs, finite, sq = jax.lax.while_loop(lambda c: c[0] < num_chunks, body, init)
-    return eqs, finite, sq
+    init = (zero_normal_equations(d.capacity, alpha.dtype), jnp.array(True),
+            jnp.zeros((), alpha.dtype))
+    return fold_chunks(store, chunk_size, fn, init)
 
 
 class Learner:
@@ -173,8 +213,9 @@ class Learner:
       (``shard_map``; trajectory i uses the same key as on one device);
     * the sample store is laid out as k equal blocks, block d on device d; each iteration appends
       the samples of device d's trajectories to block d, so samples never cross devices;
-    * each device streams its own block into the whitened normal equations, and one ``psum`` over
-      the mesh adds them (an M x M and an M-vector per device);
+    * each device adds its own samples' terms of ``P P^T`` (kept across iterations,
+      :mod:`kdpp_jax.gram`) and of ``K_MN y``, and ``psum`` over the mesh adds them (an M x M
+      for the new samples, M x 128 blocks for new points, an M-vector per sweep);
     * the dictionary growth (sequential in sample order, on the I x J new samples), the M x M solve
       and the test rollout run replicated on every device.
 
@@ -197,6 +238,9 @@ class Learner:
         if config.num_trajectories % self.devices:
             raise ValueError(f"num_trajectories = {config.num_trajectories} must be a multiple of "
                              f"the {self.devices} devices it is split over")
+        #: ``P P^T`` kept and updated across iterations (float64) or recomputed (float32); see
+        #: :meth:`regression`
+        self.incremental_gram = self.dtype == jnp.float64
         #: incremented each time ``iteration`` is traced (a retracing guard for tests)
         self.trace_count = 0
 
@@ -208,6 +252,7 @@ class Learner:
                 c.dictionary_capacity, self.state_dim, self.action_codes.shape[1], self.dtype),
             alpha=jnp.zeros((c.dictionary_capacity,), self.dtype),
             samples=empty_store(c.store_capacity_for(self.devices), self.state_dim, self.dtype),
+            gram=jnp.zeros((c.dictionary_capacity,) * 2, self.dtype),
             iteration=jnp.zeros((), jnp.int32),
             rejected_full=jnp.zeros((), jnp.int32),
             dropped_samples=jnp.zeros((), jnp.int32),
@@ -270,6 +315,13 @@ class Learner:
         count = store.count + jnp.where(fits, b, 0).astype(jnp.int32)
         return new._replace(count=count), jnp.where(fits, 0, b).astype(jnp.int32)
 
+    def targets(self, d: Dictionary, alpha, store: SampleStore, params, gamma, eta):
+        """:func:`dpp_targets` over this device's block, summed over the mesh."""
+        u, finite, sq = dpp_targets(d, alpha, self._local_store(store), self.action_codes, params,
+                                    gamma, eta, self.config.chunk_size, self.precision)
+        u, bad, sq = self._sum((u, (~finite).astype(sq.dtype), sq))
+        return u, bad == 0, sq
+
     def normal_equations(self, d: Dictionary, alpha, store: SampleStore, params, gamma, eta):
         """:func:`dpp_normal_equations` over this device's block, summed over the mesh."""
         eqs, finite, sq = dpp_normal_equations(
@@ -277,6 +329,61 @@ class Learner:
             self.config.chunk_size, self.precision)
         eqs, bad, sq = self._sum((eqs, (~finite).astype(sq.dtype), sq))
         return eqs, bad == 0, sq
+
+    def update_gram(self, gram, d0: Dictionary, d1: Dictionary, store: SampleStore,
+                    local: Transitions, stored, params):
+        """``P P^T`` after this iteration (float64, :mod:`kdpp_jax.gram`): the new samples
+        (``stored``: they went into the store) against the old dictionary, then the new points
+        against every stored sample. Each device adds its own samples; the sums go over the
+        mesh."""
+        ka = masked_action_gram(d0, self.action_codes, params, self.precision)
+        ok = jnp.broadcast_to(stored, local.action.shape)
+        knm = sample_kernel(d0, ka, local.obs, local.action, ok, params, self.precision)
+        gram = gram + self._sum(whitened_gram(d0.chol, knm, self.precision))
+        return extend_gram(gram, d1, d0.count, self._local_store(store), self.action_codes, params,
+                           self.config.chunk_size, self.precision, sum_fn=self._sum)
+
+    def regression(self, state: LearnerState, d: Dictionary, samples: SampleStore,
+                   local: Transitions, stored):
+        """Lines 16-20, ``sweeps`` times, for the grown dictionary ``d`` and the appended store.
+
+        Float64 keeps ``P P^T`` in the state (:meth:`update_gram`), factors the system once and
+        computes only the targets and ``P y = L^-1 (K_MN y)`` per sweep. Float32 recomputes the
+        normal equations per sweep from each chunk's ``P`` (:func:`dpp_normal_equations`): there
+        the update's cross blocks and ``L^-1 (K_MN y)``, rounded unlike ``P P^T``, put errors into
+        the directions that only ``sigma^2`` regularises (measured on a 3-DOF arm: alpha wrong
+        by 100x). Returns ``(alpha, gram, targets_finite, solve_ok, y . y, fit residual, jitter)``.
+        """
+        c, h = self.config, state.hyper
+        params = h.kernel
+        if self.incremental_gram:
+            gram = self.update_gram(state.gram, state.dictionary, d, samples, local, stored, params)
+            factor, info = factor_system(gram, h.sigma)
+
+        def sweep(_, carry):
+            alpha, _, finite, ok, _, _, _ = carry
+            if self.incremental_gram:
+                u, finite_i, sq = self.targets(d, alpha, samples, params, h.gamma, h.eta)
+                eqs = NormalEquations(gram, solve_triangular(d.chol, u, lower=True))
+                fac, inf = factor, info
+            else:
+                eqs, finite_i, sq = self.normal_equations(d, alpha, samples, params, h.gamma, h.eta)
+                fac, inf = factor_system(eqs.gram, h.sigma)
+            new_alpha = dual_weights(d.chol, fac, eqs.rhs)
+            good = finite_i & inf.ok & jnp.all(jnp.isfinite(new_alpha))
+            residual = relative_fit_residual(d.chol, eqs, new_alpha, sq)
+            return (jnp.where(good, new_alpha, alpha), eqs.gram, finite & finite_i, ok & good, sq,
+                    residual, inf.jitter)
+
+        zero = jnp.zeros((), self.dtype)
+        init = (state.alpha, state.gram, jnp.array(True), jnp.array(True), zero, zero, zero)
+        return jax.lax.fori_loop(0, c.sweeps, sweep, init)
+
+    def full_gram(self, state: LearnerState):
+        """``P P^T`` recomputed from the stored samples (the reference of the kept one)."""
+        gram = stored_gram(state.dictionary, self._local_store(state.samples), self.action_codes,
+                           state.hyper.kernel, self.config.chunk_size, self.precision)
+        return self._sum(gram)
 
     def preferences_fn(self, d: Dictionary, alpha, params: KernelParams):
         """A function ``states (N, ds) -> Psi (N, |A|)`` for fixed (dictionary, alpha)."""
@@ -297,8 +404,12 @@ class Learner:
         """How :func:`kdpp_jax.train.run_batched` runs several seeds in one program: vmapped, or on
         a mesh one after another (``lax.map``), each iteration spread over the devices. A mesh is
         for problems that outgrow one device, and XLA's CPU runtime deadlocks on the collectives
-        of a vmapped ``shard_map`` with data-dependent loops (seen with jax 0.10)."""
-        return "vmap" if self.mesh is None else "map"
+        of a vmapped ``shard_map`` with data-dependent loops (seen with jax 0.10). On the CPU of
+        jaxlib < 0.11, vmapped LAPACK calls can deadlock too
+        (:func:`kdpp_jax.platform.batched_lapack_can_deadlock`), so seeds are mapped there."""
+        if self.mesh is not None or batched_lapack_can_deadlock():
+            return "map"
+        return "vmap"
 
     def _state_specs(self, state: LearnerState, batched: bool):
         """Partition specs of a state on the mesh: the sample store split by blocks, everything
@@ -347,19 +458,9 @@ class Learner:
         )
         samples, dropped = self.store_samples(state.samples, local)
 
-        # Lines 16-20, ``sweeps`` times.
-        def sweep(_, carry):
-            alpha, finite, ok, _, _, _ = carry
-            eqs, finite_i, sq = self.normal_equations(d, alpha, samples, params, h.gamma, h.eta)
-            new_alpha, info = solve_dual_weights(d.chol, eqs, h.sigma)
-            good = finite_i & info.ok & jnp.all(jnp.isfinite(new_alpha))
-            residual = relative_fit_residual(d.chol, eqs, new_alpha, sq)
-            return (jnp.where(good, new_alpha, alpha), finite & finite_i, ok & good, sq, residual,
-                    info.jitter)
-
-        zero = jnp.zeros((), self.dtype)
-        alpha, targets_finite, solve_ok, target_sq, fit_residual, solve_jitter = jax.lax.fori_loop(
-            0, c.sweeps, sweep, (alpha, jnp.array(True), jnp.array(True), zero, zero, zero))
+        # Lines 16-20.
+        alpha, gram, targets_finite, solve_ok, target_sq, fit_residual, solve_jitter = (
+            self.regression(state, d, samples, local, dropped == 0))
 
         test, test_metrics, final = self.test_rollout(d, alpha, params)
         rewards = test.reward
@@ -367,6 +468,7 @@ class Learner:
             dictionary=d,
             alpha=alpha,
             samples=samples,
+            gram=gram,
             iteration=state.iteration + 1,
             rejected_full=state.rejected_full + growth.rejected_full,
             dropped_samples=state.dropped_samples + dropped,

@@ -92,17 +92,32 @@ def cholesky_with_jitter(matrix, max_tries: int = 8):
     return chol, SolveInfo(jitter, ok)
 
 
+def whitened_gram(chol, knm, precision=HIGHEST) -> jax.Array:
+    """``P P^T`` of one chunk of samples, ``P = L^-1 K_MN`` (:func:`normal_equations` without y)."""
+    p = solve_triangular(chol, knm.T, lower=True)  # (C, n)
+    return jnp.matmul(p, p.T, precision=precision)
+
+
+def factor_system(gram, sigma) -> tuple[jax.Array, SolveInfo]:
+    """Cholesky factor of ``P P^T + sigma^2 I`` (with jitter escalation): the system matrix does
+    not depend on the targets, so one factor serves every sweep of an iteration."""
+    c = gram.shape[0]
+    return cholesky_with_jitter(gram + jnp.square(sigma) * jnp.eye(c, dtype=gram.dtype))
+
+
+def dual_weights(chol, factor, rhs) -> jax.Array:
+    """``alpha = L^-T (P P^T + sigma^2 I)^-1 P y`` from the factor of :func:`factor_system`."""
+    beta = cho_solve((factor, True), rhs)
+    return solve_triangular(chol.T, beta, lower=False)
+
+
 def solve_dual_weights(chol, eqs: NormalEquations, sigma) -> tuple[jax.Array, SolveInfo]:
     """Dual weights ``alpha = (K_MN K_NM + sigma^2 K_MM)^-1 K_MN y`` from whitened normal equations.
 
     Padded dictionary slots get ``alpha = 0`` (their rows of ``P`` are zero).
     """
-    c = eqs.gram.shape[0]
-    system = eqs.gram + jnp.square(sigma) * jnp.eye(c, dtype=eqs.gram.dtype)
-    factor, info = cholesky_with_jitter(system)
-    beta = cho_solve((factor, True), eqs.rhs)
-    alpha = solve_triangular(chol.T, beta, lower=False)
-    return alpha, info
+    factor, info = factor_system(eqs.gram, sigma)
+    return dual_weights(chol, factor, eqs.rhs), info
 
 
 def relative_fit_residual(chol, eqs: NormalEquations, alpha, target_sq) -> jax.Array:

@@ -213,11 +213,16 @@ def hand_like_data(n, ds, num_actions, da, seed):
 
 
 def build_update_inputs(dtype, quick: bool):
+    """A hand-sized learner state just before an update: an ALD dictionary of about M points
+    grown from trajectory-like states, N - B stored samples with ``P P^T`` over them, and B new
+    samples (the iteration's rollouts) that are both offered to the dictionary and stored."""
     import jax
     import jax.numpy as jnp
 
     from kdpp_jax.dictionary import empty_dictionary, grow_dictionary
+    from kdpp_jax.gram import stored_gram
     from kdpp_jax.kernels import KernelParams
+    from kdpp_jax.learner import LearnerConfig
     from kdpp_jax.rollout import Transitions
     from kdpp_jax.samples import append_samples, empty_store
 
@@ -237,101 +242,166 @@ def build_update_inputs(dtype, quick: bool):
         d, _ = grow(d, jnp.asarray(s, dtype), codes[act], jnp.ones(step, bool), params, 1e-4,
                     1e-6)
         pool += 1
-    s, act, rew, nxt = hand_like_data(n, ds, a, da, seed=1)
-    store = empty_store(-(-n // chunk) * chunk, ds, dtype)
-    store, _ = append_samples(store, Transitions(jnp.asarray(s, dtype), jnp.asarray(act, jnp.int32),
-                                                 jnp.asarray(rew, dtype), jnp.asarray(nxt, dtype)))
-    cs, cact, _, _ = hand_like_data(b, ds, a, da, seed=2)
-    cand = (jnp.asarray(cs, dtype), codes[cact], jnp.ones(b, bool))
-    return dict(d=d, store=store, codes=codes, cand=cand, params=params, chunk=chunk,
-                sizes=dict(n=n, m=int(d.count), b=b, actions=a, capacity=capacity))
+
+    def transitions(k, seed):
+        s, act, rew, nxt = hand_like_data(k, ds, a, da, seed=seed)
+        return Transitions(jnp.asarray(s, dtype), jnp.asarray(act, jnp.int32),
+                           jnp.asarray(rew, dtype), jnp.asarray(nxt, dtype))
+
+    store, _ = append_samples(empty_store(-(-n // chunk) * chunk, ds, dtype), transitions(n - b, 1))
+    new = transitions(b, 2)
+    cfg = LearnerConfig(dictionary_capacity=capacity, chunk_size=chunk, num_trajectories=b // 50,
+                        steps_per_trajectory=50, max_iterations=-(-n // b), tol=1e-4,
+                        jitter=1e-6, state_length_scale=params.state_length_scale,
+                        action_length_scale=params.action_length_scale)
+    gram = jax.jit(stored_gram, static_argnums=4)(d, store, codes, params, chunk)
+    out = dict(config=cfg, d=d, store=store, gram=gram, new=new, codes=codes, params=params,
+               chunk=chunk, sizes=dict(n=n, m=int(d.count), b=b, actions=a, capacity=capacity))
+    return dict(out, **update_learner(out, dtype))
 
 
-def bench_update(quick: bool) -> list[dict]:
+def update_learner(x, dtype):
+    """The learner and its state for ``build_update_inputs``'s data cast to ``dtype``."""
+    import types
+
     import jax
     import jax.numpy as jnp
 
-    from kdpp_jax.dictionary import grow_dictionary
-    from kdpp_jax.learner import dpp_normal_equations
-    from kdpp_jax.regression import solve_dual_weights
+    from kdpp_jax.learner import make_learner
 
-    gamma, eta, sigma, tol, jitter = 0.95, 1e-4, 0.01, 1e-4, 1e-6
+    def cast(t):
+        return jax.tree_util.tree_map(
+            lambda v: v.astype(dtype) if jnp.issubdtype(v.dtype, jnp.floating) else v, t)
+
+    codes = cast(x["codes"])
+    env = types.SimpleNamespace(action_codes=codes, observation_size=x["d"].states.shape[1])
+    learner = make_learner(env, x["config"], dtype=dtype)
+    state = learner.init()._replace(dictionary=cast(x["d"]), samples=cast(x["store"]),
+                                    gram=cast(x["gram"]))
+    return dict(learner=learner, state=state, new=cast(x["new"]))
+
+
+def bench_update(quick: bool) -> list[dict]:
+    """One learning update as the learner does it (``Learner.regression`` after growth), in its
+    parts. Float64 keeps ``P P^T`` and updates it; float32 recomputes the normal equations."""
+    import jax
+    import jax.numpy as jnp
+    from jax.scipy.linalg import solve_triangular
+
+    from kdpp_jax.dictionary import grow_dictionary
+    from kdpp_jax.gram import stored_gram
+    from kdpp_jax.learner import dpp_normal_equations
+    from kdpp_jax.regression import dual_weights, factor_system, solve_dual_weights
+    from kdpp_jax.samples import append_samples
+
+    sigma = 0.01
     rows, results = [], {}
     inputs64 = build_update_inputs(jnp.float64, quick)
     # a non-trivial alpha: one regression from alpha = 0
     x = inputs64
-    eqs, _, _ = dpp_normal_equations(x["d"], jnp.zeros(x["d"].capacity), x["store"], x["codes"],
-                                     x["params"], gamma, eta, x["chunk"])
-    alpha64, _ = solve_dual_weights(x["d"].chol, eqs, sigma)
+    h = x["state"].hyper
+    eqs, _, _ = jax.jit(dpp_normal_equations, static_argnums=7)(
+        x["state"].dictionary, x["state"].alpha, x["state"].samples, x["codes"], x["params"],
+        h.gamma, h.eta, x["chunk"])
+    alpha64, _ = solve_dual_weights(x["state"].dictionary.chol, eqs, sigma)
     for dtype in (jnp.float64, jnp.float32):
-        cast = lambda t, dt=dtype: jax.tree_util.tree_map(  # noqa: E731
-            lambda v: v.astype(dt) if jnp.issubdtype(jnp.asarray(v).dtype, jnp.floating) else v, t)
-        x = dict(inputs64, **cast({k: inputs64[k] for k in ("d", "store", "codes", "cand")}))
-        alpha = alpha64.astype(dtype)
-        params, chunk = x["params"], x["chunk"]
-
-        def targets_and_equations(d, alpha, store):
-            return dpp_normal_equations(d, alpha, store, x["codes"], params, gamma, eta, chunk)
-
-        def growth(d, cand):
-            return grow_dictionary(d, *cand, params, tol, jitter)
-
-        def solve(chol, eqs):
-            return solve_dual_weights(chol, eqs, sigma)
-
-        def update(d, alpha, store, cand):
-            d, info = growth(d, cand)
-            eqs, finite, _ = targets_and_equations(d, alpha, store)
-            new_alpha, _ = solve(d.chol, eqs)
-            return new_alpha, d.count, info.added
-
-        targets_jit, update_jit = jax.jit(targets_and_equations), jax.jit(update)
-        eqs_now = targets_jit(x["d"], alpha, x["store"])[0]
-        parts = {
-            "targets+normal equations": (targets_jit, (x["d"], alpha, x["store"])),
-            "dictionary growth": (jax.jit(growth), (x["d"], x["cand"])),
-            "solve": (jax.jit(solve), (x["d"].chol, eqs_now)),
-            "whole update": (update_jit, (x["d"], alpha, x["store"], x["cand"])),
-        }
         name = jnp.dtype(dtype).name
+        x = dict(inputs64, **update_learner(inputs64, dtype))
+        learner, new = x["learner"], x["new"]
+        state = x["state"]._replace(alpha=alpha64.astype(dtype))
+        h, params = state.hyper, x["params"]
+        codes = learner.action_codes
+
+        def growth(d, new):
+            return grow_dictionary(d, new.obs, codes[new.action], jnp.ones(new.action.shape, bool),
+                                   params, h.tol, h.jitter)
+
+        def update(state, new):
+            d, info = growth(state.dictionary, new)
+            samples, dropped = append_samples(state.samples, new)
+            out = learner.regression(state, d, samples, new, dropped == 0)
+            return out[0], out[1], d.count, info.added
+
+        grow_jit = jax.jit(growth)
+        d1, _ = grow_jit(state.dictionary, new)
+        samples = append_samples(state.samples, new)[0]
+        parts = {"dictionary growth": (grow_jit, (state.dictionary, new))}
+        if learner.incremental_gram:
+            def gram_update(state, d1, samples, new):
+                return learner.update_gram(state.gram, state.dictionary, d1, samples, new, True,
+                                           params)
+
+            def targets(d1, alpha, samples):
+                u, finite, _ = learner.targets(d1, alpha, samples, params, h.gamma, h.eta)
+                return solve_triangular(d1.chol, u, lower=True), finite
+
+            gram1 = jax.jit(gram_update)(state, d1, samples, new)
+            rhs1 = jax.jit(targets)(d1, state.alpha, samples)[0]
+
+            def solve(gram, chol, rhs):
+                factor, info = factor_system(gram, sigma)
+                return dual_weights(chol, factor, rhs), info.ok
+
+            parts["P P^T update (new samples, new points)"] = (
+                jax.jit(gram_update), (state, d1, samples, new))
+            parts["targets + P y"] = (jax.jit(targets), (d1, state.alpha, samples))
+            parts["factor + solve"] = (jax.jit(solve), (gram1, d1.chol, rhs1))
+        else:
+            def equations(d1, alpha, samples):
+                return learner.normal_equations(d1, alpha, samples, params, h.gamma, h.eta)
+
+            eqs1 = jax.jit(equations)(d1, state.alpha, samples)[0]
+            parts["targets + normal equations (recomputed)"] = (
+                jax.jit(equations), (d1, state.alpha, samples))
+            parts["factor + solve"] = (jax.jit(lambda c, e: solve_dual_weights(c, e, sigma)),
+                                       (d1.chol, eqs1))
+        update_jit = jax.jit(update)
+        parts["whole update"] = (update_jit, (state, new))
         for part, (f, args) in parts.items():
             t, first = timeit(f, *args, repeats=10, budget_s=20.0)
             rows.append(dict(bench="update", dtype=name, part=part, seconds=t,
                              first_call_s=first, **x["sizes"]))
-            print(f"  update {name} {part:26s} {t * 1e3:9.2f} ms", file=sys.stderr, flush=True)
-        new_alpha, count, added = update_jit(x["d"], alpha, x["store"], x["cand"])
+            print(f"  update {name} {part:40s} {t * 1e3:9.2f} ms", file=sys.stderr, flush=True)
+        new_alpha, gram, count, added = update_jit(state, new)
         results[name] = dict(alpha=np.asarray(new_alpha, np.float64), count=int(count),
-                             added=int(added), eqs=jax.device_get(eqs_now))
-    # float32 errors against float64, on the quantities that matter
+                             added=int(added), gram=np.asarray(gram, np.float64),
+                             d1=jax.device_get(d1), samples=jax.device_get(samples))
+    # errors: the float64 update against recomputation, and float32 against float64
     r64, r32 = results["float64"], results["float32"]
     x = inputs64
     from kdpp_jax.kernels import product_gram
 
-    store = x["store"]
-    n = int(store.count)
-    knm = product_gram(store.obs[:n], x["codes"][store.action[:n]], x["d"].states,
-                       x["d"].actions, x["params"])
-    mask = np.arange(x["d"].capacity) < min(r64["count"], r32["count"])
-    fit64 = np.asarray(knm) @ np.where(mask, r64["alpha"], 0)
-    fit32 = np.asarray(knm) @ np.where(mask, r32["alpha"], 0)
+    d1, samples = r64["d1"], r64["samples"]
+    full = np.asarray(jax.jit(stored_gram, static_argnums=4)(d1, samples, x["codes"], x["params"],
+                                                              x["chunk"]))
+    n = int(samples.count)
+    knm = np.asarray(product_gram(samples.obs[:n], x["codes"][samples.action[:n]], d1.states,
+                                  d1.actions, x["params"]))
+    mask = np.arange(d1.states.shape[0]) < min(r64["count"], r32["count"])
+    fit64 = knm @ np.where(mask, r64["alpha"], 0)
+    fit32 = knm @ np.where(mask, r32["alpha"], 0)
     errs = dict(
         bench="update_errors",
         dictionary_added_float64=r64["added"], dictionary_added_float32=r32["added"],
-        fitted_values_rel_err=rel_err(fit32, fit64) if r64["count"] == r32["count"] else None,
-        normal_equations_rel_err=rel_err(r32["eqs"].gram, r64["eqs"].gram),
-        rhs_rel_err=rel_err(r32["eqs"].rhs, r64["eqs"].rhs),
+        gram_update_vs_recomputed_float64=rel_err(r64["gram"], full),
+        fitted_values_float32_vs_float64=(rel_err(fit32, fit64)
+                                          if r64["count"] == r32["count"] else None),
+        gram_float32_vs_float64=rel_err(r32["gram"], r64["gram"]),
         **x["sizes"],
     )
-    # the default (float64) solve against an independent float64 reference: the unwhitened
-    # subset-of-regressors system solved by numpy's least squares on the host
+    # the float64 update's alpha against an independent float64 reference: the same
+    # subset-of-regressors problem, min |K_NM alpha - y|^2 + sigma^2 alpha^T K_MM alpha, solved
+    # by numpy's least squares on [P^T; sigma I] with P = L^-1 K_MN from scratch on the host
     m = r64["count"]
-    g = np.asarray(r64["eqs"].gram, np.float64)[:m, :m]
-    rhs = np.asarray(r64["eqs"].rhs, np.float64)[:m]
-    beta_ref = np.linalg.lstsq(g + sigma**2 * np.eye(m), rhs, rcond=None)[0]
-    beta = np.asarray(jax.jit(lambda c, e: solve_dual_weights(c, e, sigma)[0])(
-        x["d"].chol, r64["eqs"]))
-    chol = np.asarray(x["d"].chol)[:m, :m]
-    errs["float64_solve_rel_err"] = rel_err(chol.T @ beta[:m], beta_ref)
+    eqs_ref, _, _ = jax.jit(dpp_normal_equations, static_argnums=7)(
+        jax.device_put(d1), jnp.asarray(alpha64), jax.device_put(samples), x["codes"],
+        x["params"], x["state"].hyper.gamma, x["state"].hyper.eta, x["chunk"])
+    chol = np.asarray(d1.chol)[:m, :m]
+    p = np.linalg.solve(chol, knm[:, :m].T)  # (m, n)
+    beta_ref = np.linalg.solve(p @ p.T + sigma**2 * np.eye(m), np.asarray(eqs_ref.rhs)[:m])
+    alpha_ref = np.linalg.solve(chol.T, beta_ref)
+    fit_ref = knm[:, :m] @ alpha_ref
+    errs["fitted_values_float64_vs_reference"] = rel_err(knm[:, :m] @ r64["alpha"][:m], fit_ref)
     rows.append(errs)
     print(f"  update errors {json.dumps(errs)}", file=sys.stderr, flush=True)
     return rows

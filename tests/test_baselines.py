@@ -36,6 +36,7 @@ from kdpp_jax.baselines.lspi import (
     lstdq_dual_system,
     solve_klspi_weights,
 )
+from kdpp_jax.platform import batched_lapack_can_deadlock
 from kdpp_jax.config import AlgoConfig
 from kdpp_jax.dictionary import empty_dictionary, grow_dictionary
 from kdpp_jax.kernels import KernelParams
@@ -370,7 +371,8 @@ def test_baseline_learners_end_to_end(name, baseline_runs, kdpp_first_iteration)
     learner, states, metrics = baseline_runs[name]
     kdpp_samples, kdpp_metrics = kdpp_first_iteration
     assert learner.trace_count == 1
-    assert learner.seed_batching == ("vmap" if name == "klspi" else "map")
+    vmapped = name == "klspi" and not batched_lapack_can_deadlock()
+    assert learner.seed_batching == ("vmap" if vmapped else "map")
     for t, m in enumerate(metrics):
         assert set(m) == set(kdpp_metrics)
         for k, v in m.items():

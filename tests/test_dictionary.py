@@ -1,4 +1,7 @@
+import functools
+
 import jax.numpy as jnp
+import pytest
 import numpy as np
 from conftest import np_product_gram
 
@@ -34,12 +37,14 @@ def candidates(rng, n=150):
     return s, a
 
 
-def test_growth_matches_sequential_reference(x64, rng, maybe_jit):
+@pytest.mark.parametrize("block, inner", [(32, "xla"), (4, "xla"), (8, "interpret")])
+def test_growth_matches_sequential_reference(x64, rng, maybe_jit, block, inner):
+    """Exact in-order ALD whatever the block size; ``interpret`` runs the GPU kernel's code."""
     s, a = candidates(rng)
     want, _ = np_grow(s, a, 1e-3, 1e-8, 1000)
     assert 20 < len(want) < len(s)  # a non-trivial selection
     d = empty_dictionary(200, 3, 2, jnp.float64)
-    grow = maybe_jit(grow_dictionary)
+    grow = maybe_jit(functools.partial(grow_dictionary, block=block, inner=inner))
     d, info = grow(d, s, a, jnp.ones(len(s), bool), PARAMS, 1e-3, 1e-8)
     assert int(d.count) == len(want) == int(info.added)
     np.testing.assert_allclose(d.states[: len(want)], s[want])
@@ -125,3 +130,35 @@ def test_invalid_samples_are_never_offered(x64, rng):
     d, _ = grow_dictionary(empty_dictionary(64, 3, 2, jnp.float64), s, a, valid, PARAMS, 1e-3, 1e-8)
     want, _ = np_grow(s[valid], a[valid], 1e-3, 1e-8, 64)
     np.testing.assert_allclose(d.states[: int(d.count)], s[valid][want])
+
+
+def test_growth_rejects_bad_block_and_inner(x64, rng):
+    s, a = candidates(rng, 10)
+    d = empty_dictionary(20, 3, 2, jnp.float64)
+    with pytest.raises(ValueError, match="power of two"):
+        grow_dictionary(d, s, a, jnp.ones(10, bool), PARAMS, 1e-3, block=6)
+    with pytest.raises(ValueError, match="inner"):
+        grow_dictionary(d, s, a, jnp.ones(10, bool), PARAMS, 1e-3, inner="cuda")
+
+
+def test_growth_block_kernel_matches_xla(x64, rng):
+    """The Pallas kernel (interpreted on the CPU) and the XLA form of one block agree, with the
+    buffer's room running out inside the block."""
+    from kdpp_jax.dictionary import block_ald, block_ald_pallas
+
+    x = rng.normal(size=(8, 5))
+    sblk = np.exp(-0.5 * ((x[:, None] - x[None]) ** 2).sum(-1))
+    offered = np.array([1, 1, 0, 1, 1, 1, 1, 1], float)
+    scalars = np.array([1e-3, 1e-8, 3, 0, 0, 0, 0, 0], float)
+    lb, flags = block_ald(jnp.asarray(sblk), jnp.asarray(offered), jnp.asarray(scalars))
+    lb2, flags2 = block_ald_pallas(jnp.asarray(sblk), jnp.asarray(offered), jnp.asarray(scalars),
+                                   interpret=True)
+    np.testing.assert_allclose(lb2, lb, rtol=1e-12, atol=1e-14)
+    np.testing.assert_array_equal(flags2, flags)
+    np.testing.assert_array_equal(np.asarray(flags) == 1, [1, 1, 0, 1, 0, 0, 0, 0])
+    assert np.all(np.asarray(flags)[4:] == 2)  # novel, refused: the room of 3 is used
+    # the added columns are the Cholesky factor of the added candidates' kernel (+ jitter)
+    took = [0, 1, 3]
+    np.testing.assert_allclose(np.asarray(lb)[np.ix_(took, took)],
+                               np.linalg.cholesky(sblk[np.ix_(took, took)] + 1e-8 * np.eye(3)),
+                               atol=1e-12)

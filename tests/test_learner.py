@@ -46,16 +46,24 @@ def test_small_arm_improves():
 def test_capacity_does_not_change_learning(x64):
     """Padding never changes a result: the same run at two dictionary capacities."""
     cfg = dict(SMALL, max_iterations=3)
+
+    def learner_for(capacity):
+        return make_learner(PlanarArm(2), LearnerConfig(**dict(cfg, dictionary_capacity=capacity)),
+                            dtype=jnp.float64)
+
     results = []
     for capacity in (128, 320):
-        learner = make_learner(PlanarArm(2), LearnerConfig(**dict(cfg, dictionary_capacity=capacity)),
-                               dtype=jnp.float64)
-        state, metrics = run(learner, 3)
+        state, metrics = run(learner_for(capacity), 3)
         results.append((state, metrics))
     (s1, m1), (s2, m2) = results
     m = int(s1.dictionary.count)
     assert m == int(s2.dictionary.count) < 128
-    np.testing.assert_allclose(s1.alpha[:m], s2.alpha[:m], rtol=1e-8, atol=1e-8)
+    np.testing.assert_allclose(s1.gram[:m, :m], s2.gram[:m, :m], rtol=1e-12, atol=1e-12)
+    # the preferences on the stored states (alpha itself is ill-conditioned: ~1e-6 apart)
+    obs = s1.samples.obs[: int(s1.samples.count)]
+    psi = [learner_for(c).preferences_fn(s.dictionary, s.alpha, s.hyper.kernel)(obs)
+           for c, s in ((128, s1), (320, s2))]
+    np.testing.assert_allclose(psi[0], psi[1], rtol=1e-7, atol=1e-7 * float(jnp.abs(psi[1]).max()))
     for a, b in zip(m1, m2):
         np.testing.assert_allclose(a["test_return"], b["test_return"], rtol=1e-9)
 

@@ -77,6 +77,7 @@ from kdpp_jax.baselines.features import dual_action_weights, dual_preferences
 from kdpp_jax.dictionary import Dictionary, dictionary_kernel, empty_dictionary, grow_dictionary
 from kdpp_jax.kernels import HIGHEST, KernelParams
 from kdpp_jax.learner import Hyperparameters, LearnerConfig
+from kdpp_jax.platform import batched_lapack_can_deadlock
 from kdpp_jax.preferences import action_weights, preferences_from_weights
 from kdpp_jax.samples import SampleStore, append_samples, empty_store
 
@@ -324,10 +325,14 @@ class KlspiLearner(BaselineLearner):
     in KDPP (same kernel, same ``tol``, same code); see the module docstring.
 
     ``feature_count`` is the dictionary capacity. The state is small (a C x C factor per seed), so
-    seeds are vmapped (``seed_batching = "vmap"``)."""
+    seeds are vmapped (``seed_batching = "vmap"``), except where vmapped LAPACK calls can deadlock
+    (:func:`kdpp_jax.platform.batched_lapack_can_deadlock`)."""
 
     name = "klspi"
-    seed_batching = "vmap"
+
+    @property
+    def seed_batching(self) -> str:
+        return "map" if batched_lapack_can_deadlock() else "vmap"
 
     def __init__(self, env: Any, config: LearnerConfig, algo, precision=HIGHEST,
                  dtype=jnp.float32):

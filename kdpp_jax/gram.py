@@ -1,0 +1,156 @@
+"""The whitened Gram matrix ``G = P P^T`` of line 20 over every stored sample, kept across iterations.
+
+Line 20's system (:mod:`kdpp_jax.regression`) is ``(P P^T + sigma^2 I) beta = P y`` with
+``P = L^-1 K_MN``: N stored samples against the M dictionary points, ``K_MM = L L^T``. Only ``y``
+(the DPP targets) changes with alpha; ``P P^T`` changes only because samples and dictionary points
+are added, and both are appends:
+
+* a new sample adds one column ``p = L^-1 k_M(x)`` to P, so ``G += p p^T``;
+* a new dictionary point appends a row to L (:mod:`kdpp_jax.dictionary`), so the rows of P of the
+  points already there do not change and only the new points' rows of P, and their blocks of G,
+  are new.
+
+So G is kept in the learner state and updated in O(N C dM + C^2 dN) per iteration (dM new points,
+dN new samples, C the capacity) instead of recomputed in O(N C^2). For a block of new points with
+rows ``[B, D]`` of L (B against the old points, D lower, the new points among themselves), their
+rows of P are ``D^-1 X`` with ``X = K_RN - B P_old = K_RN - V^T K_MN``, ``V = L^-T B^T``; then
+
+    Z = D^-1 X,        G[R, R] = Z Z^T,        G[old, R] = P_old Z^T = L_old^-1 (K_MN Z^T).
+
+``X`` and ``Z`` are formed directly (not as differences or transforms of Gram blocks). The
+update is exact in exact arithmetic: :func:`stored_gram`, the full recomputation,
+is its reference (tested). G is saved in checkpoints (it is the size of the factor L, which is
+saved too), so that a resumed run repeats the uninterrupted one exactly.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax.scipy.linalg import solve_triangular
+
+from kdpp_jax.dictionary import Dictionary
+from kdpp_jax.kernels import HIGHEST, KernelParams, action_gram, state_gram
+from kdpp_jax.samples import SampleStore
+
+#: new dictionary points per step of :func:`extend_gram`: the work follows the points actually
+#: added (the loop runs ceil(dM / GRAM_BLOCK) steps), not the number of candidates offered
+GRAM_BLOCK = 128
+
+
+def masked_action_gram(d: Dictionary, action_codes, params: KernelParams, precision=HIGHEST):
+    """``k_a(a, a~_m)`` for every action code against the dictionary, zero on padding, ``(A, C)``."""
+    return jnp.where(d.mask[None, :], action_gram(action_codes, d.actions, params, precision), 0.0)
+
+
+def sample_kernel(d: Dictionary, ka, obs, action, valid, params: KernelParams, precision=HIGHEST):
+    """``k([s_n, a_n], x~_m)`` of a chunk of samples against the dictionary, ``(n, C)``; zero in
+    invalid rows and padded columns (``ka`` from :func:`masked_action_gram`)."""
+    ks = state_gram(obs, d.states, params, precision)
+    return jnp.where(valid[:, None], ks * ka[action], 0.0)
+
+
+def store_chunk(store: SampleStore, i, chunk_size: int):
+    """Chunk i of the store: ``(obs, action, reward, next_obs, valid)``."""
+    def sl(x):
+        return jax.lax.dynamic_slice_in_dim(x, i * chunk_size, chunk_size, axis=0)
+
+    valid = i * chunk_size + jnp.arange(chunk_size) < store.count
+    return sl(store.obs), sl(store.action), sl(store.reward), sl(store.next_obs), valid
+
+
+def fold_chunks(store: SampleStore, chunk_size: int, fn, init):
+    """``carry = fn(carry, i)`` over the chunks that hold samples (a while loop over
+    ``ceil(count / chunk)`` of them), memory O(chunk x C)."""
+    if store.capacity % chunk_size:
+        raise ValueError(f"store capacity {store.capacity} is not a multiple of chunk {chunk_size}")
+    num_chunks = (store.count + chunk_size - 1) // chunk_size
+    _, carry = jax.lax.while_loop(lambda c: c[0] < num_chunks, lambda c: (c[0] + 1, fn(c[1], c[0])),
+                                  (jnp.zeros((), jnp.int32), init))
+    return carry
+
+
+def stored_gram(d: Dictionary, store: SampleStore, action_codes, params: KernelParams,
+                chunk_size: int, precision=HIGHEST) -> jax.Array:
+    """``P P^T`` over every stored sample, recomputed from scratch (streamed over chunks)."""
+    ka = masked_action_gram(d, action_codes, params, precision)
+
+    def fn(gram, i):
+        obs, act, _, _, valid = store_chunk(store, i, chunk_size)
+        knm = sample_kernel(d, ka, obs, act, valid, params, precision)
+        p = solve_triangular(d.chol, knm.T, lower=True)
+        return gram + jnp.matmul(p, p.T, precision=precision)
+
+    return fold_chunks(store, chunk_size, fn, jnp.zeros((d.capacity, d.capacity), d.chol.dtype))
+
+
+def new_point_rows(d: Dictionary, start, block: int):
+    """Rows ``start .. start + block`` of the factor as ``(idx, valid, B, D)``: ``B (block, C)``
+    against the points before ``start`` (zero elsewhere), ``D (block, block)`` lower among the new
+    points, identity where a row is past ``d.count``."""
+    idx = start + jnp.arange(block, dtype=jnp.int32)
+    valid = idx < d.count
+    rows = jnp.take(d.chol, idx, axis=0, mode="fill", fill_value=0.0)  # (block, C)
+    cols = jnp.arange(d.capacity)
+    b = jnp.where(valid[:, None] & (cols[None, :] < start), rows, 0.0)
+    dd = jnp.take(rows, idx, axis=1, mode="fill", fill_value=0.0)
+    both = valid[:, None] & valid[None, :]
+    dd = jnp.where(both, dd, jnp.eye(block, dtype=rows.dtype))
+    return idx, valid, b, dd
+
+
+def gram_extension_terms(d: Dictionary, start, store: SampleStore, action_codes,
+                         params: KernelParams, chunk_size: int, block: int, precision=HIGHEST):
+    """The sums over stored samples that a block of new points needs: ``K_MN Z^T`` (C, block)
+    over the points before ``start`` and ``Z Z^T`` (block, block), where ``Z = D^-1 X`` are the
+    new points' rows of P (module docstring). Sums over samples, so a sharded store adds them
+    over devices."""
+    idx, valid, b, dd = new_point_rows(d, start, block)
+    v = solve_triangular(d.chol, b.T, lower=True, trans=1)  # (C, block) = L^-T B^T, 0 from start
+    ka = masked_action_gram(d, action_codes, params, precision)
+    old = jnp.arange(d.capacity) < start
+
+    def fn(carry, i):
+        y, zz = carry
+        obs, act, _, _, ok = store_chunk(store, i, chunk_size)
+        knm = sample_kernel(d, ka, obs, act, ok, params, precision)
+        k_old = jnp.where(old[None, :], knm, 0.0)
+        k_new = jnp.where(valid[None, :], jnp.take(knm, idx, axis=1, mode="fill", fill_value=0.0),
+                          0.0)
+        xt = k_new - jnp.matmul(k_old, v, precision=precision)  # (n, block) = X^T
+        # Z Z^T from Z itself (not D^-1 X X^T D^-T): a Gram of one computed factor stays PSD
+        zt = solve_triangular(dd, xt.T, lower=True).T  # (n, block) = Z^T
+        return (y + jnp.matmul(k_old.T, zt, precision=precision),
+                zz + jnp.matmul(zt.T, zt, precision=precision))
+
+    dtype = d.chol.dtype
+    init = (jnp.zeros((d.capacity, block), dtype), jnp.zeros((block, block), dtype))
+    return fold_chunks(store, chunk_size, fn, init)
+
+
+def gram_with_new_points(gram, d: Dictionary, start, kz, zz, block: int):
+    """G with the rows and columns of the points ``start .. start + block`` filled in, from the
+    sums of :func:`gram_extension_terms` (rows of points past ``d.count`` stay zero)."""
+    idx = start + jnp.arange(block, dtype=jnp.int32)
+    old = jnp.arange(d.capacity) < start
+    cross = jnp.where(old[:, None], solve_triangular(d.chol, kz, lower=True), 0.0)  # P_old Z^T
+    rows = cross.T.at[:, idx].set(0.5 * (zz + zz.T), mode="drop")  # (block, C)
+    gram = gram.at[idx].set(rows, mode="drop")
+    return gram.at[:, idx].set(rows.T, mode="drop")
+
+
+def extend_gram(gram, d: Dictionary, start, store: SampleStore, action_codes,
+                params: KernelParams, chunk_size: int, precision=HIGHEST, block: int = GRAM_BLOCK,
+                sum_fn=lambda x: x):
+    """G over ``store`` for the dictionary ``d``, from G for its first ``start`` points: the new
+    points are taken ``block`` at a time. ``sum_fn`` adds the per-sample sums over devices."""
+
+    def body(carry):
+        at, g = carry
+        y, xx = sum_fn(gram_extension_terms(d, at, store, action_codes, params, chunk_size, block,
+                                            precision))
+        return at + block, gram_with_new_points(g, d, at, y, xx, block)
+
+    start = jnp.asarray(start, jnp.int32)
+    _, gram = jax.lax.while_loop(lambda c: c[0] < d.count, body, (start, gram))
+    return gram

@@ -1,0 +1,82 @@
+"""``P P^T`` kept across iterations (kdpp_jax.gram) equals the recomputation from scratch."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import np_product_gram
+
+from kdpp_jax.dictionary import empty_dictionary, grow_dictionary
+from kdpp_jax.gram import extend_gram, stored_gram
+from kdpp_jax.kernels import KernelParams
+from kdpp_jax.rollout import Transitions
+from kdpp_jax.samples import append_samples, empty_store
+
+PARAMS = KernelParams(0.8, 2.0)
+CODES = np.array([[-1.0, 0.0], [0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+
+
+def batch(rng, n):
+    s = rng.uniform(-1, 1, size=(n, 3))
+    act = rng.integers(0, len(CODES), size=n).astype(np.int32)
+    return Transitions(jnp.asarray(s), jnp.asarray(act), jnp.asarray(rng.normal(size=n)),
+                       jnp.asarray(s + 0.1 * rng.normal(size=s.shape)))
+
+
+def np_whitened_gram(d, store):
+    """Float64 reference: P = L^-1 K_MN with L = chol(K_MM + jitter I) from scratch."""
+    m, n = int(d.count), int(store.count)
+    ds, da = np.asarray(d.states[:m]), np.asarray(d.actions[:m])
+    s, a = np.asarray(store.obs[:n]), CODES[np.asarray(store.action[:n])]
+    kmm = np_product_gram(ds, da, ds, da, *PARAMS) + 1e-8 * np.eye(m)
+    p = np.linalg.solve(np.linalg.cholesky(kmm), np_product_gram(ds, da, s, a, *PARAMS))
+    return p @ p.T
+
+
+@pytest.mark.parametrize("capacity, block", [(120, 8), (64, 16)])
+def test_extended_gram_matches_recomputation(x64, rng, capacity, block):
+    """Three rounds of (new samples, new points), with several blocks of new points per round
+    and, at capacity 64, a dictionary that fills up part-way through a round."""
+    d = empty_dictionary(capacity, 3, 2, jnp.float64)
+    store = empty_store(256, 3, jnp.float64)
+    gram = jnp.zeros((capacity, capacity))
+    codes = jnp.asarray(CODES)
+    for _ in range(3):
+        tr = batch(rng, 60)
+        # the new samples against the old dictionary, then the new points against every sample
+        new_only, _ = append_samples(empty_store(64, 3, jnp.float64), tr)
+        gram = gram + stored_gram(d, new_only, codes, PARAMS, 32)
+        store, _ = append_samples(store, tr)
+        d1, info = grow_dictionary(d, tr.obs, codes[tr.action], jnp.ones(60, bool), PARAMS, 1e-2,
+                                   1e-8)
+        assert int(info.added) > block or int(d1.count) == capacity  # several blocks
+        gram = extend_gram(gram, d1, d.count, store, codes, PARAMS, 32, block=block)
+        d = d1
+        full = stored_gram(d, store, codes, PARAMS, 32)
+        np.testing.assert_allclose(gram, full, rtol=0, atol=1e-10 * float(jnp.abs(full).max()))
+        m = int(d.count)
+        np.testing.assert_allclose(gram[:m, :m], np_whitened_gram(d, store), rtol=0,
+                                   atol=1e-8 * float(jnp.abs(full).max()))
+        assert m == capacity or float(jnp.abs(gram[m:]).max()) == 0.0  # padding rows stay zero
+    assert int(d.count) == capacity or capacity == 120
+
+
+def test_learner_keeps_the_recomputed_gram(x64):
+    """After a few iterations the learner's kept P P^T is the recomputation."""
+    from envs.arm import PlanarArm
+    from kdpp_jax.learner import LearnerConfig, make_learner
+
+    cfg = LearnerConfig(num_trajectories=4, steps_per_trajectory=12, test_steps=12,
+                        max_iterations=4, dictionary_capacity=160, chunk_size=32,
+                        state_length_scale=1.0)
+    learner = make_learner(PlanarArm(3), cfg, dtype=jnp.float64)
+    assert learner.incremental_gram
+    step = jax.jit(learner.iteration)
+    state = learner.init()
+    for t in range(4):
+        state, m = step(state, jax.random.PRNGKey(t))
+        assert bool(m["solve_ok"]) and not bool(m["state_kept"])
+    full = learner.full_gram(state)
+    assert int(state.dictionary.count) > 20
+    np.testing.assert_allclose(state.gram, full, rtol=0, atol=1e-10 * float(jnp.abs(full).max()))
+
