@@ -29,6 +29,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.scipy.linalg import solve_triangular
 
 from kdpp_jax.kernels import HIGHEST, KernelParams, product_gram
@@ -150,14 +151,31 @@ def block_ald_pallas(s, offered, scalars, interpret: bool = False):
     return pl.pallas_call(kernel, out_shape=out, interpret=interpret)(s, offered, scalars)
 
 
+def pallas_probe_block(dtype, b: int = GROWTH_BLOCK):
+    """A fixed block for :func:`pallas_agrees`: the Gram of 32 Gaussian points in 3-D, 80%
+    offered, TOL = 1e-2, so that some candidates are added and some rejected."""
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal((b, 3))
+    s = jnp.asarray(np.exp(-0.5 * np.sum((x[:, None] - x[None]) ** 2, -1)), dtype)
+    offered = jnp.asarray(rng.random(b) < 0.8, dtype)
+    scalars = jnp.zeros((max(b, 4),), dtype).at[:4].set(jnp.asarray([1e-2, 1e-6, b - 4, 1.0]))
+    return s, offered, scalars
+
+
 @functools.lru_cache(maxsize=None)
-def _pallas_works(dtype_name: str) -> bool:
-    """Whether :func:`block_ald_pallas` compiles and runs here (probed once per dtype)."""
+def pallas_agrees(dtype_name: str, interpret: bool = False) -> bool:
+    """Whether :func:`block_ald_pallas` compiles, runs and agrees with :func:`block_ald` here
+    (probed once per dtype on :func:`pallas_probe_block`); warns and returns False if not."""
     try:
-        b = GROWTH_BLOCK
-        s = jnp.eye(b, dtype=dtype_name)
-        lb, _ = jax.jit(block_ald_pallas)(s, jnp.ones((b,), dtype_name), jnp.zeros((b,), dtype_name))
-        return bool(jnp.all(jnp.isfinite(lb)))
+        args = pallas_probe_block(dtype_name)
+        lb, flags = jax.jit(functools.partial(block_ald_pallas, interpret=interpret))(*args)
+        lb_ref, flags_ref = jax.jit(block_ald)(*args)
+        tol = 1e-4 if jnp.dtype(dtype_name).itemsize < 8 else 1e-10
+        agree = bool(jnp.all(flags == flags_ref)) and bool(jnp.allclose(lb, lb_ref, atol=tol))
+        if not agree:
+            warnings.warn("the Pallas growth kernel disagrees with the XLA form here; using the "
+                          "XLA form", RuntimeWarning, stacklevel=3)
+        return agree
     except Exception as e:  # noqa: BLE001 - any lowering failure means: use the XLA form
         warnings.warn(f"the Pallas growth kernel does not run here ({type(e).__name__}); "
                       "using the XLA form", RuntimeWarning, stacklevel=3)
@@ -165,7 +183,7 @@ def _pallas_works(dtype_name: str) -> bool:
 
 
 def _default_inner(dtype) -> str:
-    if jax.default_backend() == "gpu" and _pallas_works(jnp.dtype(dtype).name):
+    if jax.default_backend() == "gpu" and pallas_agrees(jnp.dtype(dtype).name):
         return "pallas"
     return "xla"
 
@@ -210,7 +228,8 @@ def grow_dictionary(
       tol: the ALD threshold TOL.
       jitter: diagonal jitter of the Cholesky factor.
       block: survivors per block (static).
-      inner: ``"pallas"`` (the default on GPU, if the kernel compiles there; probed once) or
+      inner: ``"pallas"`` (the default on GPU, if the kernel compiles there and agrees with the
+        XLA form, :func:`pallas_agrees`; probed once) or
         ``"xla"`` (elsewhere) for the in-block pass; ``"interpret"`` runs the Pallas kernel in
         the interpreter (tests).
     Returns:

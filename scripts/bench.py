@@ -326,6 +326,10 @@ def bench_update(quick: bool) -> list[dict]:
         d1, _ = grow_jit(state.dictionary, new)
         samples = append_samples(state.samples, new)[0]
         parts = {"dictionary growth": (grow_jit, (state.dictionary, new))}
+
+        def equations(d1, alpha, samples):
+            return learner.normal_equations(d1, alpha, samples, params, h.gamma, h.eta)
+
         if learner.incremental_gram:
             def gram_update(state, d1, samples, new):
                 return learner.update_gram(state.gram, state.dictionary, d1, samples, new, True,
@@ -346,10 +350,10 @@ def bench_update(quick: bool) -> list[dict]:
                 jax.jit(gram_update), (state, d1, samples, new))
             parts["targets + P y"] = (jax.jit(targets), (d1, state.alpha, samples))
             parts["factor + solve"] = (jax.jit(solve), (gram1, d1.chol, rhs1))
+            # what the kept P P^T and its update replace: the normal equations from scratch
+            parts["(recomputing the normal equations instead)"] = (
+                jax.jit(equations), (d1, state.alpha, samples))
         else:
-            def equations(d1, alpha, samples):
-                return learner.normal_equations(d1, alpha, samples, params, h.gamma, h.eta)
-
             eqs1 = jax.jit(equations)(d1, state.alpha, samples)[0]
             parts["targets + normal equations (recomputed)"] = (
                 jax.jit(equations), (d1, state.alpha, samples))

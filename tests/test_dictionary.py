@@ -162,3 +162,29 @@ def test_growth_block_kernel_matches_xla(x64, rng):
     np.testing.assert_allclose(np.asarray(lb)[np.ix_(took, took)],
                                np.linalg.cholesky(sblk[np.ix_(took, took)] + 1e-8 * np.eye(3)),
                                atol=1e-12)
+
+
+def test_pallas_probe_checks_agreement(x64, monkeypatch):
+    """The probe that makes the Pallas kernel the GPU default: its block adds some candidates and
+    rejects others, the interpreted kernel passes it, and a kernel that disagrees is refused."""
+    import kdpp_jax.dictionary as dictionary
+
+    dictionary.pallas_agrees.cache_clear()
+    _, flags = dictionary.block_ald(*dictionary.pallas_probe_block(jnp.float64))
+    assert {0.0, 1.0} <= set(np.asarray(flags).tolist())
+    assert dictionary.pallas_agrees("float64", interpret=True)
+    real = dictionary.block_ald_pallas
+
+    def wrong(s, offered, scalars, interpret=False):
+        lb, flags = real(s, offered, scalars, interpret=True)
+        return lb, flags.at[0].set(2.0)
+
+    monkeypatch.setattr(dictionary, "block_ald_pallas", wrong)
+    dictionary.pallas_agrees.cache_clear()
+    with pytest.warns(RuntimeWarning, match="disagrees"):
+        assert not dictionary.pallas_agrees("float64", interpret=True)
+    monkeypatch.setattr(dictionary, "block_ald_pallas", lambda *a, **k: 1 / 0)
+    dictionary.pallas_agrees.cache_clear()
+    with pytest.warns(RuntimeWarning, match="does not run"):
+        assert not dictionary.pallas_agrees("float64", interpret=True)
+    dictionary.pallas_agrees.cache_clear()
