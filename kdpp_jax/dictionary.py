@@ -17,8 +17,8 @@ The approximate-linear-dependence (ALD) novelty of Eq. 19 is the posterior varia
     delta(x) = k(x, x) - k_M(x)^T (K_MM + jitter I)^-1 k_M(x) = 1 - |L^-1 k_M(x)|^2,
 
 and a sample joins the dictionary when ``delta > TOL`` (Eq. 19, line 13). Samples are processed in
-order (line 7); :func:`grow_dictionary` gives exactly the result of that sequential loop, but a
-rejected sample costs O(B) rather than a triangular solve against the whole buffer.
+order (line 7); :func:`grow_dictionary` gives exactly the result of that sequential loop, but
+rejects most samples in one batched pass and decides the rest in blocks.
 """
 
 from __future__ import annotations

@@ -31,6 +31,7 @@ from jax.scipy.linalg import solve_triangular
 
 from kdpp_jax.dictionary import Dictionary
 from kdpp_jax.kernels import HIGHEST, KernelParams, action_gram, state_gram
+from kdpp_jax.regression import whitened_gram
 from kdpp_jax.samples import SampleStore
 
 #: new dictionary points per step of :func:`extend_gram`: the work follows the points actually
@@ -78,8 +79,7 @@ def stored_gram(d: Dictionary, store: SampleStore, action_codes, params: KernelP
     def fn(gram, i):
         obs, act, _, _, valid = store_chunk(store, i, chunk_size)
         knm = sample_kernel(d, ka, obs, act, valid, params, precision)
-        p = solve_triangular(d.chol, knm.T, lower=True)
-        return gram + jnp.matmul(p, p.T, precision=precision)
+        return gram + whitened_gram(d.chol, knm, precision)
 
     return fold_chunks(store, chunk_size, fn, jnp.zeros((d.capacity, d.capacity), d.chol.dtype))
 

@@ -144,6 +144,22 @@ def _chunk_targets(d: Dictionary, w, ka, store: SampleStore, i, action_codes, pa
     return y, knm
 
 
+def _fold_targets(d: Dictionary, alpha, store: SampleStore, action_codes, params, gamma, eta,
+                  chunk_size: int, precision, add, init):
+    """Lines 16-19 over the chunks of the store that hold samples: ``acc = add(acc, y, knm)`` per
+    chunk (:func:`_chunk_targets`), with whether every target was finite and ``y . y``."""
+    w = action_weights(d, alpha, action_codes, params, precision)  # (A, C)
+    ka = masked_action_gram(d, action_codes, params, precision)
+
+    def fn(carry, i):
+        acc, finite, sq = carry
+        y, knm = _chunk_targets(d, w, ka, store, i, action_codes, params, gamma, eta, chunk_size,
+                                precision)
+        return add(acc, y, knm), finite & jnp.all(jnp.isfinite(y)), sq + y @ y
+
+    return fold_chunks(store, chunk_size, fn, (init, jnp.array(True), jnp.zeros((), alpha.dtype)))
+
+
 def dpp_targets(
     d: Dictionary,
     alpha,
@@ -158,19 +174,9 @@ def dpp_targets(
     """Lines 16-19, streamed over the chunks of the store that hold samples: the DPP target y_n
     (Eq. 9) of every stored sample, reduced to ``K_MN y`` (C,) (line 20's right-hand side before
     whitening). Also returns whether every target was finite and ``y . y`` (a diagnostic)."""
-    w = action_weights(d, alpha, action_codes, params, precision)  # (A, C)
-    ka = masked_action_gram(d, action_codes, params, precision)
-
-    def fn(carry, i):
-        u, finite, sq = carry
-        y, knm = _chunk_targets(d, w, ka, store, i, action_codes, params, gamma, eta, chunk_size,
-                                precision)
-        return (u + jnp.matmul(y, knm, precision=precision), finite & jnp.all(jnp.isfinite(y)),
-                sq + y @ y)
-
-    zero = jnp.zeros((), alpha.dtype)
-    return fold_chunks(store, chunk_size, fn, (jnp.zeros((d.capacity,), alpha.dtype),
-                                               jnp.array(True), zero))
+    return _fold_targets(d, alpha, store, action_codes, params, gamma, eta, chunk_size, precision,
+                         lambda u, y, knm: u + jnp.matmul(y, knm, precision=precision),
+                         jnp.zeros((d.capacity,), alpha.dtype))
 
 
 def dpp_normal_equations(
@@ -188,19 +194,11 @@ def dpp_normal_equations(
     chunks that hold samples: each chunk's ``P = L^-1 K_MN`` gives both ``P P^T`` and ``P y``, so
     the two are rounded consistently (the float32 path, and the reference of the float64 one).
     Returns the equations, whether every target was finite and ``y . y``."""
-    w = action_weights(d, alpha, action_codes, params, precision)  # (A, C)
-    ka = masked_action_gram(d, action_codes, params, precision)
+    def add(eqs, y, knm):
+        return add_normal_equations(eqs, normal_equations(d.chol, knm, y, precision))
 
-    def fn(carry, i):
-        eqs, finite, sq = carry
-        y, knm = _chunk_targets(d, w, ka, store, i, action_codes, params, gamma, eta, chunk_size,
-                                precision)
-        return (add_normal_equations(eqs, normal_equations(d.chol, knm, y, precision)),
-                finite & jnp.all(jnp.isfinite(y)), sq + y @ y)
-
-    init = (zero_normal_equations(d.capacity, alpha.dtype), jnp.array(True),
-            jnp.zeros((), alpha.dtype))
-    return fold_chunks(store, chunk_size, fn, init)
+    return _fold_targets(d, alpha, store, action_codes, params, gamma, eta, chunk_size, precision,
+                         add, zero_normal_equations(d.capacity, alpha.dtype))
 
 
 class Learner:

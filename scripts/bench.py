@@ -395,7 +395,7 @@ def bench_update(quick: bool) -> list[dict]:
     )
     # the float64 update's alpha against an independent float64 reference: the same
     # subset-of-regressors problem, min |K_NM alpha - y|^2 + sigma^2 alpha^T K_MM alpha, solved
-    # by numpy's least squares on [P^T; sigma I] with P = L^-1 K_MN from scratch on the host
+    # by numpy's dense solves with P = L^-1 K_MN from scratch on the host
     m = r64["count"]
     eqs_ref, _, _ = jax.jit(dpp_normal_equations, static_argnums=7)(
         jax.device_put(d1), jnp.asarray(alpha64), jax.device_put(samples), x["codes"],
