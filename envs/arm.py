@@ -15,7 +15,19 @@ Actions: each joint moves by +0.0875 rad, -0.0875 rad or holds (then clipped to 
   in exploration. We keep one hold: 2N + 1 distinct actions (21 at N = 10, 41 at N = 20).
 * ``action_set="auto"`` (default): product for N <= 4, single otherwise, as in the paper.
 
-``action_codes`` are the signed increments in units of the step, in {-1, 0, 1}^N.
+``action_codes`` are what the kernel sees of an action (``increments`` are what the step does):
+
+* ``action_coding="signed"`` (default): the signed increments in units of the step, {-1, 0, 1}^N.
+  Hold (code 0) is the centroid of the codes, nearer to every move than the moves are to each
+  other, so a wide action kernel makes Psi(s, hold) nearly the average of Psi(s, moves); with an
+  affine Psi(s, .) it can never be the maximum.
+* ``action_coding="per_joint"``: each joint's choice (decrease, hold, increase) one-hot, 3N
+  numbers. Hold is still nearer to every move (sqrt 2) than moves of two joints are (2).
+* ``action_coding="one_hot"``: the action index one-hot, A numbers: every action is sqrt 2 from
+  every other, so the kernel treats hold like any move.
+
+Measured at 10 DOF (docs/results.md, "Tuning"): with signed and per-joint codes the greedy policy
+never chose hold anywhere in the stored states of any seed.
 """
 
 from __future__ import annotations
@@ -45,6 +57,22 @@ def arm_action_codes(num_joints: int, action_set: str) -> np.ndarray:
     raise ValueError(f"action_set must be 'product', 'single' or 'auto', got {action_set!r}")
 
 
+ACTION_CODINGS = ("signed", "per_joint", "one_hot")
+
+
+def kernel_action_codes(increments: np.ndarray, coding: str) -> np.ndarray:
+    """The kernel's codes for an ``(A, N)`` increment table in {-1, 0, 1} (module docstring):
+    ``signed`` ``(A, N)``, ``per_joint`` ``(A, 3N)``, ``one_hot`` ``(A, A)``."""
+    inc = np.asarray(increments, np.float32)
+    if coding == "signed":
+        return inc
+    if coding == "per_joint":
+        return np.eye(3, dtype=np.float32)[(inc + 1).astype(int)].reshape(inc.shape[0], -1)
+    if coding == "one_hot":
+        return np.eye(inc.shape[0], dtype=np.float32)
+    raise ValueError(f"action_coding must be one of {ACTION_CODINGS}, got {coding!r}")
+
+
 def end_effector(theta: jax.Array) -> jax.Array:
     """Planar forward kinematics with equal links summing to 1 m, ``(..., N) -> (..., 2)``."""
     n = theta.shape[-1]
@@ -71,6 +99,7 @@ class PlanarArm(Environment):
         reward_scale: float = 1000.0,
         success_reward: float = -1.0,
         joint_limit: float = math.pi / 2,
+        action_coding: str = "signed",
     ):
         if num_joints < 1:
             raise ValueError(f"num_joints must be >= 1, got {num_joints}")
@@ -87,7 +116,10 @@ class PlanarArm(Environment):
         self.reward_scale = float(reward_scale)
         self.success_reward = float(success_reward)
         self.joint_limit = float(joint_limit)
-        self.action_codes = jnp.asarray(arm_action_codes(num_joints, action_set))
+        increments = arm_action_codes(num_joints, action_set)
+        self.action_codes = jnp.asarray(kernel_action_codes(increments, action_coding))
+        self.action_coding = action_coding
+        self.increments = jnp.asarray(increments)
         self.observation_size = num_joints
         self.observation_bounds = (np.full(num_joints, -self.joint_limit),
                                    np.full(num_joints, self.joint_limit))
@@ -106,7 +138,7 @@ class PlanarArm(Environment):
         return self._state(theta, jnp.zeros((), jnp.float32))
 
     def step(self, state: State, action: jax.Array) -> State:
-        delta = self.step_size * self.action_codes[action]
+        delta = self.step_size * self.increments[action]
         theta = jnp.clip(state.pipeline_state + delta, -self.joint_limit, self.joint_limit)
         return self._state(theta, self.reward(theta))
 

@@ -26,6 +26,23 @@ def boltzmann_softmax(psi: jax.Array, eta) -> jax.Array:
     return jnp.sum(weights * psi, axis=-1)
 
 
+def boltzmann_entropy(psi: jax.Array, eta) -> jax.Array:
+    """Entropy of the soft-max policy ``softmax(eta * psi)`` over the last axis, over ``log A``.
+
+    1 means M_eta (Eq. 7) is the mean over actions (the targets evaluate a uniformly random
+    policy); 0 means it is the maximum (value iteration). It tells whether ``eta`` suits the
+    scale of Psi, which the paper's single value (1e-4) cannot for every reward scale.
+
+    Args:
+      psi: ``(..., A)`` action preferences.
+      eta: inverse temperature (scalar, >= 0).
+    Returns:
+      ``(...)`` normalised entropies in [0, 1].
+    """
+    logp = jax.nn.log_softmax(eta * psi, axis=-1)
+    return -jnp.sum(jnp.exp(logp) * logp, axis=-1) / jnp.log(psi.shape[-1])
+
+
 def dpp_target(psi_sa, psi_s, psi_next, reward, gamma, eta) -> jax.Array:
     """Empirical DPP operator O Psi (Eq. 9) for a batch of transitions (s, a, r, s').
 
@@ -47,3 +64,10 @@ def dpp_target(psi_sa, psi_s, psi_next, reward, gamma, eta) -> jax.Array:
         + gamma * boltzmann_softmax(psi_next, eta)
         - boltzmann_softmax(psi_s, eta)
     )
+
+
+def entropy_sample(obs: jax.Array, size: int = 512) -> jax.Array:
+    """Every k-th of ``obs (n, ds)``, at most about ``size`` rows (n is static): the states at
+    which the learners report :func:`boltzmann_entropy`, so the metric costs a bounded number of
+    preference evaluations whatever the batch."""
+    return obs[:: max(1, obs.shape[0] // size)]

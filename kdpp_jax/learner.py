@@ -28,7 +28,7 @@ import jax.numpy as jnp
 from jax.scipy.linalg import solve_triangular
 
 from kdpp_jax.dictionary import Dictionary, empty_dictionary, grow_dictionary
-from kdpp_jax.dpp import dpp_target
+from kdpp_jax.dpp import boltzmann_entropy, dpp_target, entropy_sample
 from kdpp_jax.gram import (
     extend_gram,
     fold_chunks,
@@ -50,7 +50,7 @@ from kdpp_jax.regression import (
     whitened_gram,
     zero_normal_equations,
 )
-from kdpp_jax.rollout import Transitions, greedy_policy, rollout, rollout_from_keys, softmax_policy
+from kdpp_jax.rollout import Transitions, greedy_test_rollout, rollout_from_keys, softmax_policy
 from kdpp_jax.samples import SampleStore, append_samples, empty_store
 
 #: the mesh axis that samples and trajectories are split over (see :class:`Learner`)
@@ -392,10 +392,8 @@ class Learner:
         """Greedy test rollout from the env's reset.
 
         Returns ``(transitions, per-step metrics, final env state)`` of the one trajectory."""
-        policy = greedy_policy(self.preferences_fn(d, alpha, params))
-        key = jax.random.PRNGKey(0)  # the greedy policy and the paper's resets are deterministic
-        out = rollout(self.env, policy, key, 1, self.config.test_steps)
-        return jax.tree_util.tree_map(lambda x: x[0], out)
+        return greedy_test_rollout(self.env, self.preferences_fn(d, alpha, params),
+                                   self.config.test_steps)
 
     @property
     def seed_batching(self) -> str:
@@ -462,6 +460,8 @@ class Learner:
 
         test, test_metrics, final = self.test_rollout(d, alpha, params)
         rewards = test.reward
+        policy_entropy = jnp.mean(boltzmann_entropy(
+            self.preferences_fn(d, alpha, params)(entropy_sample(flat.obs)), h.eta))
         new_state = LearnerState(
             dictionary=d,
             alpha=alpha,
@@ -483,6 +483,8 @@ class Learner:
             "test_return": jnp.sum(rewards),
             "final_reward": rewards[-1],
             "success": self.env.success(final),
+            # the criterion met at some step of the test rollout (not necessarily the last)
+            "test_reached": jnp.any(test_metrics["success"]),
             # after a fault the previous dictionary is kept: report the one in the new state
             "dictionary_size": new_state.dictionary.count,
             "dictionary_added": jnp.where(good, growth.added, 0),
@@ -498,6 +500,8 @@ class Learner:
             "target_rms": jnp.sqrt(target_sq / samples.count),
             "fit_residual": fit_residual,  # |K alpha - O Psi| / |O Psi| on the stored samples
             "solve_jitter": solve_jitter,
+            # M_eta's sharpness at the iteration's states: 1 = mean over actions, 0 = max
+            "policy_entropy": policy_entropy,
         }
         metrics.update({f"test_{k}": v for k, v in final.metrics.items()})
         # per-step traces of the greedy test rollout, (test_steps,) each: reward and env metrics

@@ -23,19 +23,23 @@ class Transitions(NamedTuple):
 Policy = Callable[[jax.Array, jax.Array], jax.Array]  # (key, obs (ds,)) -> action int32
 
 
-def rollout(env: Any, policy: Policy, key: jax.Array, num_trajectories: int, num_steps: int):
+def rollout(env: Any, policy: Policy, key: jax.Array, num_trajectories: int, num_steps: int,
+            with_success: bool = False):
     """Runs ``num_trajectories`` trajectories of ``num_steps`` steps.
 
     Returns:
       ``(transitions, metrics, final_state)``: ``Transitions`` with leading shape
       ``(num_trajectories, num_steps)``, the per-step env metrics of the states reached (a dict of
-      ``(num_trajectories, num_steps)`` arrays) and the final env states (leading axis
+      ``(num_trajectories, num_steps)`` arrays; with ``with_success`` also ``"success"``, the
+      env's criterion at every state reached) and the final env states (leading axis
       ``num_trajectories``).
     """
-    return rollout_from_keys(env, policy, jax.random.split(key, num_trajectories), num_steps)
+    return rollout_from_keys(env, policy, jax.random.split(key, num_trajectories), num_steps,
+                             with_success)
 
 
-def rollout_from_keys(env: Any, policy: Policy, keys: jax.Array, num_steps: int):
+def rollout_from_keys(env: Any, policy: Policy, keys: jax.Array, num_steps: int,
+                      with_success: bool = False):
     """:func:`rollout` with one PRNG key per trajectory, ``keys (I, 2)``: trajectory i depends on
     ``keys[i]`` only, so the trajectories can be split across devices and give the same result."""
 
@@ -45,7 +49,8 @@ def rollout_from_keys(env: Any, policy: Policy, keys: jax.Array, num_steps: int)
         def step(state, k):
             action = policy(k, state.obs).astype(jnp.int32)
             nxt = env.step(state, action)
-            return nxt, (Transitions(state.obs, action, nxt.reward, nxt.obs), nxt.metrics)
+            metrics = dict(nxt.metrics, success=env.success(nxt)) if with_success else nxt.metrics
+            return nxt, (Transitions(state.obs, action, nxt.reward, nxt.obs), metrics)
 
         final, (transitions, metrics) = jax.lax.scan(
             step, env.reset(reset_key), jax.random.split(policy_key, num_steps))
@@ -73,3 +78,12 @@ def greedy_policy(preferences_fn: Callable) -> Policy:
         return jnp.argmax(preferences_fn(obs[None])[0])
 
     return policy
+
+
+def greedy_test_rollout(env: Any, preferences_fn: Callable, steps: int):
+    """The greedy test rollout from the env's reset: ``(transitions, step metrics, final state)``
+    of the one trajectory. The step metrics include ``"success"``, the criterion at every step, so
+    a run can tell a policy that reached the goal and left it from one that never reached it."""
+    key = jax.random.PRNGKey(0)  # the greedy policy and the paper's resets are deterministic
+    out = rollout(env, greedy_policy(preferences_fn), key, 1, steps, with_success=True)
+    return jax.tree_util.tree_map(lambda x: x[0], out)

@@ -305,6 +305,7 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
     dict_size = [0] * k
     dict_full = [False] * k
     successes = [False] * k
+    reached = [0] * k  # iterations whose test rollout met the criterion at some step
     warned = []
     faults = []
     ck = load_latest_checkpoint(out_dir, state, config_dict, force) if resume else None
@@ -313,6 +314,7 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
         e = ck.extra
         final_reward, test_return = list(e["final_reward"]), list(e["test_return"])
         dict_size, successes = list(e["dictionary_size"]), list(e["successes"])
+        reached = list(e.get("test_reached_iterations", reached))
         dict_full = list(e.get("dictionary_full",
                                [int(x) >= cfg.kdpp.dictionary_capacity for x in dict_size]))
         prior_wall = float(e.get("wall_s", 0.0))
@@ -350,6 +352,7 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
             dict_full[i] = bool(row["dictionary_full"])
             test_return[i] = row["test_return"]
             successes[i] = successes[i] or row["success"]
+            reached[i] += bool(row.get("test_reached", False))
         log.flush()
         for i in np.flatnonzero(active):
             bad = [q for q, flag in (("DPP targets", "targets_finite"), ("solve", "solve_ok"))
@@ -384,6 +387,7 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
             "dictionary_size": [int(x) for x in dict_size],
             "dictionary_full": [bool(x) for x in dict_full],
             "successes": [bool(x) for x in successes],
+            "test_reached_iterations": [int(x) for x in reached],
             "wall_s": prior_wall + time.perf_counter() - t_start,
             "dictionary_full_warned": bool(warned), "label": label, "numerical_faults": faults,
             # the sample store's block layout depends on the device count (see Learner)
@@ -417,6 +421,10 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
         "iterations_to_success": success_at,
         "final_reward": final_reward,
         "test_return": test_return,
+        # per seed: iterations whose greedy test rollout met the criterion at some step; a seed
+        # that never succeeded but has some reached the goal and did not stay (see README)
+        "test_reached_iterations": [int(x) for x in reached],
+        "reached_not_held": sum(1 for r, ok in zip(reached, successes) if r and not ok),
         # per seed, from its last metrics (every learner reports these; see kdpp_jax.baselines)
         "dictionary_size": [int(x) for x in dict_size],
         "iterations_run": iterations_run,
@@ -568,6 +576,8 @@ def main(argv=None) -> int:
     print(
         f"{label}: success {len(its)}/{summary['seeds']}"
         + (f", iterations to success mean {np.mean(its):.1f} (min {min(its)}, max {max(its)})" if its else "")
+        + (f"; {summary['reached_not_held']} of the others reached the goal in a test rollout "
+           "but did not stay" if summary.get("reached_not_held") else "")
         + f", dictionary size mean {np.mean(summary['dictionary_size']):.0f}"
         + f", {summary['wall_s']:.1f} s ({summary['wall_s_per_iteration']:.2f} s/iteration) on "
         + summary["device"]

@@ -16,6 +16,8 @@ Parts (all side by side on the same device, whose name heads the output):
   with the float32 errors against float64.
 * ``envs``: environment throughput (``scripts/bench_envs.py``).
 * ``e2e``: ``kdpp-train`` wall time per iteration and to success, one seed and 10 seeds.
+* ``seeds`` (not in the default set): 10 seeds in one program against one seed, every seed running
+  the same iterations, so the ratio compares equal work (``e2e``'s runs stop at success).
 
 A figure is a median over repeats after a warm-up call (compilation is reported apart). The size
 grid is in ``SIZES``; ``--quick`` shrinks everything to run on a laptop CPU in about a minute.
@@ -447,6 +449,61 @@ def bench_e2e(configs, seeds_list, extra_sets, out_root: Path) -> list[dict]:
     return rows
 
 
+def bench_seeds(configs, seeds_list, iterations: int, extra_sets) -> list[dict]:
+    """Seconds per iteration of ``K`` seeds in one program against one seed, on the same work.
+
+    ``e2e`` runs to success, so its seeds stop at different iterations and a one-seed run that
+    succeeds early does less work than ten seeds that go on. Here every seed runs the same
+    ``iterations`` iterations (nothing frozen), batched as ``kdpp-train`` batches them (``vmap``,
+    or ``lax.map`` where the learner's ``seed_batching`` says so), so the stored samples and
+    dictionaries grow alike and iteration t costs the same per seed in every run. The ratio of
+    the medians over iterations 2.. (the first compiles) is the cost of ``K`` seeds in units of one.
+    """
+    import jax
+
+    from kdpp_jax.config import load_config
+    from kdpp_jax.train import build_learner, stack_states
+
+    rows = []
+    for config in configs:
+        path = ROOT / config if not Path(config).is_absolute() else config
+        sets = list(extra_sets.get(Path(config).stem, []))
+        cfg = load_config(path, sets)
+        if cfg.kdpp.max_iterations < iterations:  # the store holds max_iterations x I x J
+            cfg = load_config(path, sets + [f"kdpp.max_iterations={iterations}"])
+        learner = build_learner(cfg)
+        batching = getattr(learner, "seed_batching", "vmap")
+        if batching == "map":
+            step = jax.jit(lambda s, k: jax.lax.map(lambda x: learner.iteration(*x), (s, k)))
+        else:
+            step = jax.jit(jax.vmap(learner.iteration))
+        per_k = {}
+        for k in seeds_list:
+            state = stack_states([learner.init()] * k)
+            keys = jax.random.split(jax.random.PRNGKey(cfg.run.seed), k)
+            times = []
+            for t in range(iterations):
+                kt = jax.vmap(lambda kk: jax.random.fold_in(kk, t))(keys)
+                t0 = time.perf_counter()
+                state, metrics = step(state, kt)
+                jax.block_until_ready(metrics)
+                times.append(time.perf_counter() - t0)
+            per_k[k] = times
+            rows.append(dict(
+                bench="seeds", config=Path(config).stem, seeds=k, iterations=iterations,
+                batching=batching, first_iteration_s=times[0],
+                median_iteration_s=float(np.median(times[1:])) if iterations > 1 else times[0],
+                iteration_s=times, dictionary_size=np.asarray(metrics["dictionary_size"]).tolist(),
+                samples=np.asarray(metrics["samples"]).tolist()))
+            print(f"  seeds {config} K={k}: median {rows[-1]['median_iteration_s']:.4f} s/it",
+                  file=sys.stderr, flush=True)
+        base = [r for r in rows if r["config"] == Path(config).stem and r["seeds"] == seeds_list[0]]
+        for r in rows:
+            if r["config"] == Path(config).stem and r["bench"] == "seeds":
+                r["cost_vs_first"] = r["median_iteration_s"] / base[0]["median_iteration_s"]
+    return rows
+
+
 # ---------------------------------------------------------------------------------------------
 
 def print_tables(device, ceilings, rows):
@@ -485,6 +542,14 @@ def print_tables(device, ceilings, rows):
             size = r.get("dof", "")
             print(f"| {r['bench']} | {size} / {r.get('batch', '')} | {r['steps_per_s']:.3g} | "
                   f"{r.get('compile_s') or 0:.1f} |")
+    sd = [r for r in rows if r["bench"] == "seeds"]
+    if sd:
+        print("\n| config | seeds | batching | iterations | first it (s) | median it (s) | "
+              "cost in one-seed units |\n|---|---|---|---|---|---|---|")
+        for r in sd:
+            print(f"| {r['config']} | {r['seeds']} | {r['batching']} | {r['iterations']} | "
+                  f"{r['first_iteration_s']:.2f} | {r['median_iteration_s']:.4f} | "
+                  f"{r['cost_vs_first']:.2f}x |")
     e2e = [r for r in rows if r["bench"] == "e2e"]
     if e2e:
         print("\n| config | seeds | first it (s) | median it (s) | iterations | success | "
@@ -506,11 +571,13 @@ def main(argv=None) -> int:
     p.add_argument("--json", default=str(ROOT / "runs" / "bench" / "bench.json"))
     p.add_argument("--e2e-configs", default="configs/arm4.toml,configs/arm10.toml,configs/hand.toml")
     p.add_argument("--e2e-seeds", default="1,10")
+    p.add_argument("--seeds-iterations", type=int, default=8,
+                   help="iterations per run of the seeds part (every seed runs all of them)")
     p.add_argument("--e2e-set", action="append", default=[], metavar="CONFIG:SECTION.KEY=VALUE",
                    help="an override for one e2e config, e.g. hand:kdpp.max_iterations=4")
     args = p.parse_args(argv)
     parts = set(args.parts.split(","))
-    unknown = parts - {"ceilings", "prefs", "update", "envs", "e2e"}
+    unknown = parts - {"ceilings", "prefs", "update", "envs", "e2e", "seeds"}
     if unknown:
         p.error(f"unknown parts {sorted(unknown)}")
 
@@ -536,16 +603,19 @@ def main(argv=None) -> int:
         import bench_envs
 
         rows += bench_envs.run(quick=args.quick)
+    sets = {}
+    for item in args.e2e_set:
+        name, _, s = item.partition(":")
+        sets.setdefault(name, []).append(s)
+    if args.quick:
+        for name in ("arm4", "arm10", "hand"):
+            sets.setdefault(name, []).extend(["kdpp.max_iterations=2"])
+    seeds_list = [int(s) for s in args.e2e_seeds.split(",")]
+    if "seeds" in parts:
+        rows += bench_seeds(args.e2e_configs.split(","), seeds_list,
+                            2 if args.quick else args.seeds_iterations, sets)
     if "e2e" in parts:
-        sets = {}
-        for item in args.e2e_set:
-            name, _, s = item.partition(":")
-            sets.setdefault(name, []).append(s)
-        if args.quick:
-            for name in ("arm4", "arm10", "hand"):
-                sets.setdefault(name, []).extend(["kdpp.max_iterations=2"])
-        rows += bench_e2e(args.e2e_configs.split(","), [int(s) for s in args.e2e_seeds.split(",")],
-                          sets, ROOT / "runs" / "bench")
+        rows += bench_e2e(args.e2e_configs.split(","), seeds_list, sets, ROOT / "runs" / "bench")
     print_tables(device, ceilings, rows)
     out = Path(args.json)
     out.parent.mkdir(parents=True, exist_ok=True)

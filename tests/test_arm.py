@@ -45,6 +45,32 @@ def test_action_tables():
         PlanarArm(0)
 
 
+def test_action_codings_change_the_codes_not_the_dynamics():
+    signed = PlanarArm(10)
+    per_joint = PlanarArm(10, action_coding="per_joint")
+    one_hot = PlanarArm(10, action_coding="one_hot")
+    codes = np.asarray(per_joint.action_codes)
+    assert codes.shape == (21, 30) and len({tuple(r) for r in codes}) == 21
+    blocks = codes.reshape(21, 10, 3)
+    np.testing.assert_array_equal(blocks.sum(-1), 1.0)  # one choice per joint
+    # the choice index is the signed increment + 1 (decrease, hold, increase)
+    np.testing.assert_array_equal(blocks.argmax(-1) - 1, np.asarray(signed.action_codes))
+    # per joint, hold is sqrt(2) from every move, moves of two joints 2 apart; one-hot: all sqrt(2)
+    d = np.linalg.norm(codes[:, None] - codes[None], axis=-1)
+    np.testing.assert_allclose(d[0, 1:], np.sqrt(2.0))
+    np.testing.assert_allclose(d[1, 3], 2.0)
+    np.testing.assert_array_equal(one_hot.action_codes, np.eye(21))
+    key = jax.random.PRNGKey(0)
+    for a in range(21):
+        s1 = signed.step(signed.reset(key), jnp.int32(a))
+        for other in (per_joint, one_hot):
+            s2 = other.step(other.reset(key), jnp.int32(a))
+            np.testing.assert_array_equal(s1.obs, s2.obs)
+            np.testing.assert_array_equal(s1.reward, s2.reward)
+    with pytest.raises(ValueError, match="action_coding"):
+        PlanarArm(4, action_coding="binary")
+
+
 def test_step_moves_and_clips():
     env = PlanarArm(2, action_set="single")  # codes: hold, j0-, j0+, j1-, j1+
     s = env.reset(jax.random.PRNGKey(0))

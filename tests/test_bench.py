@@ -184,3 +184,24 @@ def test_floor_is_the_slowest_resource():
     assert bench.floor_seconds(1e12, 1e6, 1e6, 1e12, c) == pytest.approx(1.0)  # matmul-bound
     assert bench.floor_seconds(1e6, 1e9, 1e6, 1e12, c) == pytest.approx(1.0)  # exp-bound
     assert bench.floor_seconds(1e6, 1e6, 1e10, 1e12, c) == pytest.approx(1.0)  # memory-bound
+
+
+def test_seeds_bench_runs_every_seed_the_same_iterations(tmp_path):
+    """The seeds part compares equal work: every seed of every K runs all the iterations."""
+    from conftest import TINY_TOML
+
+    import bench
+
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY_TOML)
+    # 3 iterations of a config with max_iterations = 2: the store is made room for all of them
+    rows = bench.bench_seeds([str(cfg)], [1, 2], 3, {})
+    assert [r["seeds"] for r in rows] == [1, 2]
+    for r in rows:
+        assert len(r["iteration_s"]) == 3 and all(_positive(t) for t in r["iteration_s"])
+        # 3 iterations x 3 trajectories x 8 steps stored by every seed: none stopped early
+        assert r["samples"] == [3 * 3 * 8] * r["seeds"]
+        assert len(r["dictionary_size"]) == r["seeds"]
+        assert all(0 < m <= 64 for m in r["dictionary_size"])
+    assert rows[0]["cost_vs_first"] == 1.0
+    assert rows[1]["cost_vs_first"] == rows[1]["median_iteration_s"] / rows[0]["median_iteration_s"]

@@ -2,7 +2,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from kdpp_jax.dpp import boltzmann_softmax, dpp_target
+from kdpp_jax.dpp import boltzmann_entropy, boltzmann_softmax, dpp_target
 
 
 def np_softmax_op(psi, eta):
@@ -50,3 +50,18 @@ def test_dpp_target_matches_eq9(x64, rng, maybe_jit):
     want = psi_s[np.arange(n), act] + r + gamma * np_softmax_op(psi_next, eta) - np_softmax_op(psi_s, eta)
     got = maybe_jit(dpp_target)(psi_s[np.arange(n), act], psi_s, psi_next, r, gamma, eta)
     np.testing.assert_allclose(got, want, rtol=1e-12)
+
+
+def test_boltzmann_entropy_matches_reference_and_limits(x64, rng):
+    psi = rng.normal(size=(7, 21)) * 300.0
+    for eta in (1e-4, 1e-2, 1.0):
+        z = eta * psi
+        p = np.exp(z - z.max(1, keepdims=True))
+        p /= p.sum(1, keepdims=True)
+        ref = -(p * np.log(np.maximum(p, 1e-300))).sum(1) / np.log(21)
+        np.testing.assert_allclose(boltzmann_entropy(jnp.asarray(psi), eta), ref, rtol=1e-10,
+                                   atol=1e-12)
+    np.testing.assert_allclose(boltzmann_entropy(jnp.asarray(psi), 0.0), 1.0, rtol=1e-12)
+    # a sharp soft-max (eta * gaps in the hundreds) is greedy: entropy 0, finite
+    sharp = boltzmann_entropy(jnp.asarray(psi), 10.0)
+    assert np.all(np.isfinite(sharp)) and np.all(np.asarray(sharp) < 1e-6)

@@ -41,6 +41,15 @@ def test_small_arm_improves():
     assert all(bool(m["targets_finite"]) and bool(m["solve_ok"]) for m in metrics)
     assert max(returns[1:]) > returns[0] + 20.0, returns
     assert max(float(m["final_reward"]) for m in metrics) > -5.0
+    # the per-step criterion of the test rollout is the arm's (reward above -1) at every step,
+    # and test_reached says whether any step met it; the final step's is the success flag
+    for m in metrics:
+        np.testing.assert_array_equal(m["trace_success"], m["trace_reward"] > -1.0)
+        assert bool(m["test_reached"]) == bool(np.any(m["trace_reward"] > -1.0))
+        assert bool(m["success"]) == bool(m["trace_success"][-1])
+        assert 0.0 <= float(m["policy_entropy"]) <= 1.0
+    # t = 0's regression starts from Psi = 0; by the last iteration the soft-max is not uniform
+    assert float(metrics[-1]["policy_entropy"]) < 1.0
 
 
 def test_capacity_does_not_change_learning(x64):

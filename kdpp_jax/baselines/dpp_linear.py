@@ -54,11 +54,11 @@ from kdpp_jax.baselines.features import (
     state_rbf_grid,
     store_state_kernel,
 )
-from kdpp_jax.dpp import dpp_target
+from kdpp_jax.dpp import boltzmann_entropy, dpp_target, entropy_sample
 from kdpp_jax.kernels import HIGHEST
 from kdpp_jax.learner import Hyperparameters, LearnerConfig
 from kdpp_jax.regression import SolveInfo, cholesky_with_jitter
-from kdpp_jax.rollout import Transitions, greedy_policy, rollout, softmax_policy
+from kdpp_jax.rollout import Transitions, greedy_test_rollout, rollout, softmax_policy
 from kdpp_jax.samples import SampleStore, append_samples, empty_store
 
 
@@ -110,13 +110,6 @@ def collect_samples(env, preferences_fn: Callable, key, iteration, eta_explore,
     return tr, flat
 
 
-def greedy_test_rollout(env, preferences_fn: Callable, steps: int):
-    """Greedy test rollout from the env's reset: ``(transitions, step metrics, final state)``."""
-    key = jax.random.PRNGKey(0)  # the greedy policy and the paper's resets are deterministic
-    out = rollout(env, greedy_policy(preferences_fn), key, 1, steps)
-    return jax.tree_util.tree_map(lambda x: x[0], out)
-
-
 def samples_finite(flat: Transitions) -> jax.Array:
     return (jnp.all(jnp.isfinite(flat.obs)) & jnp.all(jnp.isfinite(flat.reward))
             & jnp.all(jnp.isfinite(flat.next_obs)))
@@ -130,14 +123,17 @@ def keep_state_on_fault(new_state, state, good):
 
 def iteration_metrics(env, state, new_state, good, tr, test, test_metrics, final, samples, *,
                       dictionary_size, dictionary_added, dictionary_full, targets_finite, solve_ok,
-                      target_sq, fit_residual, solve_jitter) -> dict:
-    """The metrics dict of :meth:`kdpp_jax.learner.Learner.iteration`, key for key."""
+                      target_sq, fit_residual, solve_jitter, policy_entropy) -> dict:
+    """The metrics dict of :meth:`kdpp_jax.learner.Learner.iteration`, key for key
+    (``policy_entropy`` 0 for LSPI and KLSPI, whose backups use the greedy policy: the max)."""
     rewards = test.reward
     metrics = {
         "iteration": state.iteration,
         "test_return": jnp.sum(rewards),
         "final_reward": rewards[-1],
         "success": env.success(final),
+        # the criterion met at some step of the test rollout (not necessarily the last)
+        "test_reached": jnp.any(test_metrics["success"]),
         "dictionary_size": jnp.asarray(dictionary_size, jnp.int32),
         "dictionary_added": jnp.asarray(dictionary_added, jnp.int32),
         "dictionary_full": jnp.asarray(dictionary_full, bool),
@@ -151,6 +147,7 @@ def iteration_metrics(env, state, new_state, good, tr, test, test_metrics, final
         "target_rms": jnp.sqrt(target_sq / samples.count),
         "fit_residual": fit_residual,
         "solve_jitter": solve_jitter,
+        "policy_entropy": jnp.asarray(policy_entropy, target_sq.dtype),
     }
     metrics.update({f"test_{k}": v for k, v in final.metrics.items()})
     metrics["trace_reward"] = rewards
@@ -351,8 +348,9 @@ class DppLinearLearner(DualGridLearner):
             0, c.sweeps, sweep,
             (state.weights, jnp.array(True), jnp.array(True), zero, zero, zero))
 
-        test, test_metrics, final = greedy_test_rollout(
-            self.env, self.preferences_fn(samples, weights, kernel), c.test_steps)
+        prefs = self.preferences_fn(samples, weights, kernel)
+        test, test_metrics, final = greedy_test_rollout(self.env, prefs, c.test_steps)
+        policy_entropy = jnp.mean(boltzmann_entropy(prefs(entropy_sample(flat.obs)), h.eta))
         new_state = DualState(weights, samples, state.iteration + 1, state.rejected_full,
                               state.dropped_samples + dropped, h)
         good = targets_finite & solve_ok & samples_finite(flat)
@@ -363,5 +361,6 @@ class DppLinearLearner(DualGridLearner):
             dictionary_added=samples.count - state.samples.count,
             dictionary_full=False,  # never refuses a sample the store keeps (see samples_dropped)
             targets_finite=targets_finite, solve_ok=solve_ok, target_sq=target_sq,
+            policy_entropy=policy_entropy,
             fit_residual=fit_residual, solve_jitter=jitter)
         return new_state, metrics

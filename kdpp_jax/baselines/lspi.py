@@ -67,7 +67,6 @@ from kdpp_jax.baselines.dpp_linear import (
     DualState,
     collect_samples,
     filled_chunks,
-    greedy_test_rollout,
     iteration_metrics,
     keep_state_on_fault,
     samples_finite,
@@ -78,6 +77,7 @@ from kdpp_jax.dictionary import Dictionary, dictionary_kernel, empty_dictionary,
 from kdpp_jax.kernels import HIGHEST, KernelParams
 from kdpp_jax.learner import Hyperparameters, LearnerConfig
 from kdpp_jax.platform import batched_lapack_can_deadlock
+from kdpp_jax.rollout import greedy_test_rollout
 from kdpp_jax.preferences import action_weights, preferences_from_weights
 from kdpp_jax.samples import SampleStore, append_samples, empty_store
 
@@ -219,7 +219,8 @@ class LspiLearner(DualGridLearner):
             dictionary_size=samples.count, dictionary_added=samples.count - state.samples.count,
             dictionary_full=False, targets_finite=solution_ok, solve_ok=solve_ok,
             target_sq=target_sq, fit_residual=relative_residual(target_sq, residual_sq),
-            solve_jitter=jnp.zeros((), self.dtype))
+            # LSTD-Q backs up the greedy policy: its operator is the max, entropy 0
+            solve_jitter=jnp.zeros((), self.dtype), policy_entropy=0.0)
         return new_state, metrics
 
 
@@ -389,5 +390,6 @@ class KlspiLearner(BaselineLearner):
             dictionary_size=d.count, dictionary_added=growth.added,
             dictionary_full=d.count >= d.capacity, targets_finite=solution_ok, solve_ok=solve_ok,
             target_sq=target_sq, fit_residual=relative_residual(target_sq, residual_sq),
-            solve_jitter=jnp.zeros((), self.dtype))
+            # LSTD-Q backs up the greedy policy: its operator is the max, entropy 0
+            solve_jitter=jnp.zeros((), self.dtype), policy_entropy=0.0)
         return new_state, metrics
