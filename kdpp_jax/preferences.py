@@ -13,10 +13,13 @@ baseline.
 
 from __future__ import annotations
 
+import functools
+import warnings
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from kdpp_jax.dictionary import Dictionary
 from kdpp_jax.kernels import HIGHEST, KernelParams, action_gram, product_gram, state_gram
@@ -67,3 +70,126 @@ def action_preferences_streamed(states, d: Dictionary, alpha, action_codes, para
     out = jax.lax.map(lambda s: preferences_from_weights(s, d, w, params, precision),
                       padded.reshape(-1, chunk, states.shape[1]))
     return out.reshape(-1, out.shape[-1])[:n]
+
+
+# ---------------------------------------------------------------------------------------------
+# One GPU kernel for the factored form: the (N, C) state Gram never reaches memory.
+#
+# The streamed form writes each chunk's K_s (chunk x C) to memory and reads it back for the
+# matmul with the weights. At N = 1e6, C = 2e4 that round trip is 160 GB, about 77 ms of an H100's
+# copy bandwidth, as much again as the matmuls (50 ms at true float32) or the exps (53 ms). Here
+# every program takes a block of states and one block of actions, loops over the dictionary in
+# blocks, and for each forms the block of K_s from the dot product and the norms, exponentiates it
+# in registers and accumulates its product with the block's weights, as attention kernels do.
+
+FUSED_BLOCK_N, FUSED_BLOCK_M = 64, 64  # states per program, dictionary points per step
+FUSED_MAX_BLOCK_A = 128  # actions per program: all of them up to 128 (power of two), else tiles
+
+
+def fused_blocks(num_actions: int) -> tuple[int, int, int]:
+    """(states, dictionary points, actions) per program and step: an action tile of the smallest
+    power of two >= |A| (>= 16) up to 128, so that arms (|A| <= 41) compute each exp once and the
+    hand's 625 actions take 5 tiles of 128 (the accumulator stays 64 x 128 in registers)."""
+    return FUSED_BLOCK_N, FUSED_BLOCK_M, min(_next_pow2(num_actions, 16), FUSED_MAX_BLOCK_A)
+
+
+def _next_pow2(x: int, least: int) -> int:
+    return max(least, 1 << (int(x) - 1).bit_length())
+
+
+def _fused_kernel(xs_ref, sn_ref, xd_ref, dn_ref, wt_ref, o_ref, *, block_m: int, steps: int):
+    from jax.experimental import pallas as pl
+
+    xs, sn = xs_ref[...], sn_ref[...]
+
+    def step(k, acc):
+        rows = pl.ds(k * block_m, block_m)
+        xd, dn, wt = xd_ref[rows, :], dn_ref[rows], wt_ref[rows, :]
+        cross = jax.lax.dot_general(xs, xd, (((1,), (1,)), ((), ())), precision=HIGHEST)
+        ks = jnp.exp(-0.5 * jnp.maximum(sn[:, None] + dn[None, :] - 2.0 * cross, 0.0))
+        return acc + jnp.dot(ks, wt, precision=HIGHEST)
+
+    acc = jnp.zeros(o_ref.shape, xs.dtype)
+    o_ref[...] = jax.lax.fori_loop(0, steps, step, acc)
+
+
+def preferences_fused(states, d: Dictionary, w: ActionWeights, params, blocks=None,
+                      interpret: bool | None = None):
+    """:func:`preferences_from_weights` as one Pallas kernel (true float32 or float64 matmuls,
+    ``HIGHEST``), ``(N, ds) -> (N, |A|)``.
+
+    States, dictionary rows and actions are padded to whole blocks (the state dimension to a power
+    of two, at least 16, as the GPU's matmul tiles need); padded dictionary rows carry zero weight
+    and padded states and actions are cut off, so padding never changes a result (tested against
+    the XLA form in interpret mode). Memory: the inputs and the ``(N, |A|)`` output only.
+    ``interpret=None`` runs the kernel compiled on a GPU and interpreted (slowly, for checking)
+    elsewhere.
+    """
+    from jax.experimental import pallas as pl
+
+    if interpret is None:
+        interpret = jax.default_backend() != "gpu"
+    n, ds = states.shape
+    c, a = w.weights.shape[1], w.weights.shape[0]
+    bn, bm, ba = fused_blocks(a) if blocks is None else blocks
+    dsp = _next_pow2(ds, 16)
+    npad, cpad, apad = -n % bn, -c % bm, -a % ba
+    inv = 1.0 / params.state_length_scale
+    xs = jnp.pad(states * inv, ((0, npad), (0, dsp - ds)))
+    xd = jnp.pad(d.states * inv, ((0, cpad), (0, dsp - ds)))
+    wt = jnp.pad(w.weights.T, ((0, cpad), (0, apad)))  # padded rows: zero weight
+    sn, dn = jnp.sum(xs * xs, axis=1), jnp.sum(xd * xd, axis=1)
+    n_all, c_all, a_all = n + npad, c + cpad, a + apad
+    kernel = functools.partial(_fused_kernel, block_m=bm, steps=c_all // bm)
+    out = pl.pallas_call(
+        kernel,
+        grid=(n_all // bn, a_all // ba),
+        in_specs=[
+            pl.BlockSpec((bn, dsp), lambda i, j: (i, 0)),
+            pl.BlockSpec((bn,), lambda i, j: (i,)),
+            pl.BlockSpec((c_all, dsp), lambda i, j: (0, 0)),
+            pl.BlockSpec((c_all,), lambda i, j: (0,)),
+            pl.BlockSpec((c_all, ba), lambda i, j: (0, j)),
+        ],
+        out_specs=pl.BlockSpec((bn, ba), lambda i, j: (i, j)),
+        out_shape=jax.ShapeDtypeStruct((n_all, a_all), xs.dtype),
+        interpret=interpret,
+    )(xs, sn, xd, dn, wt)
+    return out[:n, :a]
+
+
+def action_preferences_fused(states, d: Dictionary, alpha, action_codes, params, blocks=None,
+                             interpret: bool | None = None):
+    """:func:`action_preferences` through :func:`preferences_fused`."""
+    w = action_weights(d, alpha, action_codes, params, HIGHEST)
+    return preferences_fused(states, d, w, params, blocks, interpret)
+
+
+@functools.lru_cache(maxsize=None)
+def fused_agrees(dtype_name: str, interpret: bool = False) -> bool:
+    """Whether :func:`action_preferences_fused` compiles, runs and agrees with the XLA form here
+    (once per dtype, on 200 states x 21 actions x 100 points); warns and returns False if not."""
+    try:
+        rng = np.random.default_rng(0)
+        dt = jnp.dtype(dtype_name)
+        s = jnp.asarray(rng.normal(size=(200, 5)), dt)
+        codes = jnp.asarray(rng.integers(-1, 2, size=(21, 3)), dt)
+        d = Dictionary(jnp.asarray(rng.normal(size=(128, 5)), dt), codes[rng.integers(0, 21, 128)],
+                       jnp.eye(1, dtype=dt), jnp.asarray(100, jnp.int32))
+        alpha = jnp.asarray(rng.normal(size=128), dt)
+        from kdpp_jax.kernels import KernelParams
+
+        p = KernelParams(1.5, 2.0)
+        out = jax.jit(functools.partial(action_preferences_fused, interpret=interpret))(
+            s, d, alpha, codes, p)
+        ref = jax.jit(action_preferences)(s, d, alpha, codes, p)
+        err = float(jnp.max(jnp.abs(out - ref)) / jnp.max(jnp.abs(ref)))
+        agree = err < (1e-5 if dt.itemsize < 8 else 1e-12)
+        if not agree:
+            warnings.warn(f"the fused preferences kernel disagrees with the XLA form here "
+                          f"(relative error {err:.1e})", RuntimeWarning, stacklevel=2)
+        return agree
+    except Exception as e:  # noqa: BLE001 - any lowering failure means: not available here
+        warnings.warn(f"the fused preferences kernel does not run here ({type(e).__name__}: {e})",
+                      RuntimeWarning, stacklevel=2)
+        return False

@@ -8,7 +8,9 @@ Parts (all side by side on the same device, whose name heads the output):
   float64), the fused ``exp`` rate and the copy bandwidth; the roofline floors below use these.
 * ``prefs``: all-action preferences Psi(s, .) for N states x |A| actions against M dictionary points,
   the factored product-kernel form (:func:`kdpp_jax.preferences.action_preferences_streamed`)
-  against the direct kernel on concatenated [s, a]; each time beside its roofline floor (FLOPs
+  against the direct kernel on concatenated [s, a], and on a GPU the same factored form as one
+  Pallas kernel that keeps each block of K_s on chip
+  (:func:`kdpp_jax.preferences.action_preferences_fused`); each time beside its roofline floor (FLOPs
   and bytes counted, over the ceilings) and the achieved fraction; the relative error of each
   float32 precision against float64 on the first rows.
 * ``update``: one whole KDPP learning update at hand size (DPP targets and normal equations over
@@ -136,7 +138,18 @@ def bench_preferences(sizes, ceilings, quick: bool) -> list[dict]:
     import jax.numpy as jnp
 
     from kdpp_jax.kernels import KernelParams
-    from kdpp_jax.preferences import action_preferences_direct, action_preferences_streamed
+    from kdpp_jax.preferences import (
+        action_preferences_direct,
+        action_preferences_fused,
+        action_preferences_streamed,
+        fused_agrees,
+        fused_blocks,
+    )
+
+    def fused_here(dtype):
+        if jax.default_backend() != "gpu":
+            return False  # interpret mode elsewhere: a correctness check, not a benchmark
+        return fused_agrees(dtype)
 
     params = KernelParams(4.0, 4.0)  # wide enough that the kernel is not ~0 in 24 dimensions
     rows = []
@@ -159,6 +172,10 @@ def bench_preferences(sizes, ceilings, quick: bool) -> list[dict]:
             variants.append(("factored", "float64", "highest"))
         if n * a * m <= 2e10:  # the direct form is O(N |A| M): only at hand size
             variants += [("direct", "float32", "highest"), ("direct", "float32", "default")]
+        if fused_here("float32"):  # one Pallas kernel, K_s kept on chip (GPU only)
+            variants.append(("fused", "float32", "highest"))
+        if n * m <= 5e7 and fused_here("float64"):
+            variants.append(("fused", "float64", "highest"))
         for form, dtype, prec in variants:
             args = ((states64, d64, alpha64, codes64) if dtype == "float64"
                     else (states32, d32, alpha32, codes32))
@@ -167,6 +184,10 @@ def bench_preferences(sizes, ceilings, quick: bool) -> list[dict]:
                 f = jax.jit(lambda s, dd, al, co, p=p, ch=chunk: action_preferences_streamed(
                     s, dd, al, co, params, ch, p))
                 flops, exps = mm_flops, float(n) * m
+            elif form == "fused":
+                f = jax.jit(lambda s, dd, al, co: action_preferences_fused(s, dd, al, co, params))
+                tiles = -(-a // fused_blocks(a)[2])  # each action tile recomputes its exps
+                flops, exps = 2.0 * n * m * ds * tiles + 2.0 * n * m * a, float(n) * m * tiles
             else:
                 dchunk = max(1, min(n, int(2e8 // (a * m))))
 

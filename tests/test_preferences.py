@@ -65,3 +65,32 @@ def test_streamed_equals_factored(x64, rng):
     streamed = action_preferences_streamed(states, d, alpha, codes, PARAMS, chunk=5)
     assert streamed.shape == (23, 9)
     np.testing.assert_allclose(streamed, full, rtol=1e-13, atol=1e-13)
+
+
+def test_fused_kernel_equals_reference_with_padding_and_tiles(x64, rng):
+    """The Pallas kernel (interpret mode here) against the numpy product-kernel reference: states,
+    dictionary rows and actions that are not whole blocks, garbage in the dictionary's padding,
+    and more actions than one tile (12 actions in tiles of 8)."""
+    from kdpp_jax.preferences import action_preferences_fused
+
+    d, alpha, codes = setup(rng)  # capacity 64, count < 64, garbage alpha in the padding
+    codes = np.concatenate([codes, codes[:3] * 0.5])  # 12 actions
+    states = rng.uniform(-1, 1, size=(21, 3))
+    fused = action_preferences_fused(states, d, alpha, codes, PARAMS, blocks=(16, 16, 8),
+                                     interpret=True)
+    assert fused.shape == (21, 12)
+    m = int(d.count)
+    ref = np.stack([np_product_gram(states, np.tile(c, (21, 1)), np.asarray(d.states[:m]),
+                                    np.asarray(d.actions[:m]), 1.2, 3.0) @ np.asarray(alpha[:m])
+                    for c in codes], axis=1)
+    np.testing.assert_allclose(fused, ref, rtol=1e-11, atol=1e-12)
+    # the default blocks (one tile of 16 actions) give the same; interpret=None: compiled on a
+    # GPU, interpreted elsewhere
+    np.testing.assert_allclose(action_preferences_fused(states, d, alpha, codes, PARAMS), ref,
+                               rtol=1e-11, atol=1e-12)
+
+
+def test_fused_probe_agrees_in_interpret_mode(x64):
+    from kdpp_jax.preferences import fused_agrees
+
+    assert fused_agrees("float64", interpret=True)
