@@ -30,9 +30,10 @@ def test_shipped_configs_are_valid(configs):
     assert cfg.kdpp.gamma == 0.95 and cfg.kdpp.sigma == 0.01
     assert cfg.kdpp.eta == (1e-3 if configs.name in ("arm4.toml", "arm20.toml") else 1e-4)
     assert cfg.kdpp.tol == 1e-4
-    if cfg.env_name == "arm":  # the README's length-scale rule l_s = 0.75 sqrt(N)
-        n = cfg.env["num_joints"]
-        assert abs(cfg.kdpp.state_length_scale - 0.75 * n**0.5) < 0.03 * n**0.5
+    if cfg.env_name == "arm":  # README, "Length scales": 1.5 rad where measured (4 and 10 DOF),
+        n = cfg.env["num_joints"]  # the first rule 0.75 sqrt(N) where not yet
+        expected = 1.5 if n in (4, 10) else 0.75 * n**0.5
+        assert abs(cfg.kdpp.state_length_scale - expected) < 0.03 * n**0.5
 
 
 @pytest.mark.parametrize(
