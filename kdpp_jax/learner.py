@@ -458,10 +458,10 @@ class Learner:
         alpha, gram, targets_finite, solve_ok, target_sq, fit_residual, solve_jitter = (
             self.regression(state, d, samples, local, dropped == 0))
 
-        test, test_metrics, final = self.test_rollout(d, alpha, params)
+        prefs = self.preferences_fn(d, alpha, params)  # the action weights once, for both uses
+        test, test_metrics, final = greedy_test_rollout(self.env, prefs, self.config.test_steps)
         rewards = test.reward
-        policy_entropy = jnp.mean(boltzmann_entropy(
-            self.preferences_fn(d, alpha, params)(entropy_sample(flat.obs)), h.eta))
+        policy_entropy = jnp.mean(boltzmann_entropy(prefs(entropy_sample(flat.obs)), h.eta))
         new_state = LearnerState(
             dictionary=d,
             alpha=alpha,

@@ -177,8 +177,6 @@ def fused_agrees(dtype_name: str, interpret: bool = False) -> bool:
         d = Dictionary(jnp.asarray(rng.normal(size=(128, 5)), dt), codes[rng.integers(0, 21, 128)],
                        jnp.eye(1, dtype=dt), jnp.asarray(100, jnp.int32))
         alpha = jnp.asarray(rng.normal(size=128), dt)
-        from kdpp_jax.kernels import KernelParams
-
         p = KernelParams(1.5, 2.0)
         out = jax.jit(functools.partial(action_preferences_fused, interpret=interpret))(
             s, d, alpha, codes, p)

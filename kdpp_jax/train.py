@@ -116,6 +116,18 @@ def _jsonable(x):
     return v if math.isfinite(v) else None
 
 
+def seed_batched(learner, fn):
+    """``fn`` jitted over a leading seed axis of all its arguments, as ``kdpp-train`` batches
+    seeds: ``vmap``, or ``jax.lax.map`` (one seed after another inside the program) for a learner
+    whose ``seed_batching`` is ``"map"``: the DPP/LSPI baselines' N x N temporaries are GBs per
+    seed, and KDPP on a mesh spreads each seed's iteration over the devices."""
+    import jax
+
+    if getattr(learner, "seed_batching", "vmap") == "map":
+        return jax.jit(lambda *args: jax.lax.map(lambda x: fn(*x), args))
+    return jax.jit(jax.vmap(fn))
+
+
 def run_batched(learner, state, seed_keys, max_iterations: int, on_iteration=None,
                 start_iteration: int = 0, success_at=None, after_iteration=None):
     """Runs a batch of independent learners (leading axis B of ``state`` and ``seed_keys``) in one
@@ -139,12 +151,7 @@ def run_batched(learner, state, seed_keys, max_iterations: int, on_iteration=Non
         new = jax.tree_util.tree_map(lambda n, o: jnp.where(active, n, o), new, state)
         return new, metrics
 
-    if getattr(learner, "seed_batching", "vmap") == "map":
-        # one seed after another inside the program: the DPP/LSPI baselines' N x N temporaries
-        # are GBs per seed, and KDPP on a mesh spreads each seed's iteration over the devices
-        step = jax.jit(lambda s, k, a: jax.lax.map(lambda x: masked_iteration(*x), (s, k, a)))
-    else:
-        step = jax.jit(jax.vmap(masked_iteration))
+    step = seed_batched(learner, masked_iteration)
     if hasattr(learner, "place"):  # a sharded learner's state starts where it will stay
         state = learner.place(state)
     b = seed_keys.shape[0]

@@ -483,7 +483,7 @@ def bench_seeds(configs, seeds_list, iterations: int, extra_sets) -> list[dict]:
     import jax
 
     from kdpp_jax.config import load_config
-    from kdpp_jax.train import build_learner, stack_states
+    from kdpp_jax.train import build_learner, seed_batched, stack_states
 
     rows = []
     for config in configs:
@@ -494,10 +494,7 @@ def bench_seeds(configs, seeds_list, iterations: int, extra_sets) -> list[dict]:
             cfg = load_config(path, sets + [f"kdpp.max_iterations={iterations}"])
         learner = build_learner(cfg)
         batching = getattr(learner, "seed_batching", "vmap")
-        if batching == "map":
-            step = jax.jit(lambda s, k: jax.lax.map(lambda x: learner.iteration(*x), (s, k)))
-        else:
-            step = jax.jit(jax.vmap(learner.iteration))
+        step = seed_batched(learner, learner.iteration)
         per_k = {}
         for k in seeds_list:
             state = stack_states([learner.init()] * k)

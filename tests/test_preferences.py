@@ -19,6 +19,14 @@ def setup(rng, capacity=64, dtype=jnp.float64):
     return d, alpha, codes
 
 
+def np_preferences(states, d, alpha, codes):
+    """float64 numpy reference: Psi(s, a) = sum_m alpha_m k([s, a], x~_m) over the used points."""
+    m, n = int(d.count), states.shape[0]
+    return np.stack([np_product_gram(states, np.tile(c, (n, 1)), np.asarray(d.states[:m]),
+                                     np.asarray(d.actions[:m]), 1.2, 3.0) @ np.asarray(alpha[:m])
+                     for c in codes], axis=1)
+
+
 def test_factored_equals_direct_and_reference(x64, rng, maybe_jit):
     d, alpha, codes = setup(rng)
     states = rng.uniform(-1, 1, size=(11, 3))
@@ -26,13 +34,8 @@ def test_factored_equals_direct_and_reference(x64, rng, maybe_jit):
     direct = maybe_jit(action_preferences_direct)(states, d, alpha, codes, PARAMS)
     assert fact.shape == (11, 9)
     np.testing.assert_allclose(fact, direct, rtol=1e-11, atol=1e-12)
-    m = int(d.count)
-    ref = np.zeros((11, 9))
-    for j, c in enumerate(codes):
-        k = np_product_gram(states, np.tile(c, (11, 1)), np.asarray(d.states[:m]),
-                            np.asarray(d.actions[:m]), 1.2, 3.0)
-        ref[:, j] = k @ np.asarray(alpha[:m])
-    np.testing.assert_allclose(fact, ref, rtol=1e-11, atol=1e-12)
+    np.testing.assert_allclose(fact, np_preferences(states, d, alpha, codes), rtol=1e-11,
+                               atol=1e-12)
 
 
 def test_float32_factored_close_to_direct(rng):
@@ -79,10 +82,7 @@ def test_fused_kernel_equals_reference_with_padding_and_tiles(x64, rng):
     fused = action_preferences_fused(states, d, alpha, codes, PARAMS, blocks=(16, 16, 8),
                                      interpret=True)
     assert fused.shape == (21, 12)
-    m = int(d.count)
-    ref = np.stack([np_product_gram(states, np.tile(c, (21, 1)), np.asarray(d.states[:m]),
-                                    np.asarray(d.actions[:m]), 1.2, 3.0) @ np.asarray(alpha[:m])
-                    for c in codes], axis=1)
+    ref = np_preferences(states, d, alpha, codes)
     np.testing.assert_allclose(fused, ref, rtol=1e-11, atol=1e-12)
     # the default blocks (one tile of 16 actions) give the same; interpret=None: compiled on a
     # GPU, interpreted elsewhere

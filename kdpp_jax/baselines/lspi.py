@@ -77,8 +77,8 @@ from kdpp_jax.dictionary import Dictionary, dictionary_kernel, empty_dictionary,
 from kdpp_jax.kernels import HIGHEST, KernelParams
 from kdpp_jax.learner import Hyperparameters, LearnerConfig
 from kdpp_jax.platform import batched_lapack_can_deadlock
-from kdpp_jax.rollout import greedy_test_rollout
 from kdpp_jax.preferences import action_weights, preferences_from_weights
+from kdpp_jax.rollout import greedy_test_rollout
 from kdpp_jax.samples import SampleStore, append_samples, empty_store
 
 # ---------------------------------------------------------------------------------------------
