@@ -388,12 +388,14 @@ class Learner:
         w = action_weights(d, alpha, self.action_codes, params, self.precision)
         return lambda s: preferences_from_weights(s, d, w, params, self.precision)
 
-    def test_rollout(self, d: Dictionary, alpha, params: KernelParams):
-        """Greedy test rollout from the env's reset.
+    def test_rollout(self, d: Dictionary, alpha, params: KernelParams, prefs=None):
+        """Greedy test rollout from the env's reset (``prefs``: :meth:`preferences_fn` of the same
+        arguments, when the caller has built it already).
 
         Returns ``(transitions, per-step metrics, final env state)`` of the one trajectory."""
-        return greedy_test_rollout(self.env, self.preferences_fn(d, alpha, params),
-                                   self.config.test_steps)
+        if prefs is None:
+            prefs = self.preferences_fn(d, alpha, params)
+        return greedy_test_rollout(self.env, prefs, self.config.test_steps)
 
     @property
     def seed_batching(self) -> str:
@@ -459,7 +461,7 @@ class Learner:
             self.regression(state, d, samples, local, dropped == 0))
 
         prefs = self.preferences_fn(d, alpha, params)  # the action weights once, for both uses
-        test, test_metrics, final = greedy_test_rollout(self.env, prefs, self.config.test_steps)
+        test, test_metrics, final = self.test_rollout(d, alpha, params, prefs)
         rewards = test.reward
         policy_entropy = jnp.mean(boltzmann_entropy(prefs(entropy_sample(flat.obs)), h.eta))
         new_state = LearnerState(
