@@ -1,8 +1,39 @@
-"""Shared fixtures: float64 references and a with/without-jit parameter."""
+"""Shared fixtures: float64 references and a with/without-jit parameter; one compilation cache
+for the whole session."""
+
+import os
+import shutil
+import tempfile
 
 import jax
 import numpy as np
 import pytest
+
+# Many tests compile the same programs: the learner's iteration for the same tiny config in several
+# modules, and the kdpp-train subprocesses of the checkpoint, script and reproduce tests (a resumed
+# run compiles exactly what the run it resumes compiled). JAX's persistent compilation cache, in a
+# directory made for this session and inherited by the subprocesses through the environment, lets
+# each such program compile once: about a fifth of the suite's time on a 2-core machine. It changes
+# what is compiled not at all (the cache key is the program), only how often. A user's own
+# JAX_COMPILATION_CACHE_DIR is kept and not removed.
+_SESSION_CACHE = None
+
+
+def pytest_configure(config):
+    global _SESSION_CACHE
+    if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+        _SESSION_CACHE = tempfile.mkdtemp(prefix="kdpp-jax-test-cache-")
+        os.environ["JAX_COMPILATION_CACHE_DIR"] = _SESSION_CACHE
+    # programs that compile in under 0.2 s are not worth a file
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
+    jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                      float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
+
+
+def pytest_unconfigure(config):
+    if _SESSION_CACHE is not None:
+        shutil.rmtree(_SESSION_CACHE, ignore_errors=True)
 
 
 #: a tiny 2-DOF arm config, for command-line and config tests

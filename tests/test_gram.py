@@ -12,6 +12,11 @@ from kdpp_jax.kernels import KernelParams
 from kdpp_jax.rollout import Transitions
 from kdpp_jax.samples import append_samples, empty_store
 
+# jitted, as the learner runs them (eager dispatch is slow)
+_grow = jax.jit(grow_dictionary)
+_stored_gram = jax.jit(stored_gram, static_argnames="chunk_size")
+_extend_gram = jax.jit(extend_gram, static_argnames=("chunk_size", "block"))
+
 PARAMS = KernelParams(0.8, 2.0)
 CODES = np.array([[-1.0, 0.0], [0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
 
@@ -45,14 +50,14 @@ def test_extended_gram_matches_recomputation(x64, rng, capacity, block):
         tr = batch(rng, 60)
         # the new samples against the old dictionary, then the new points against every sample
         new_only, _ = append_samples(empty_store(64, 3, jnp.float64), tr)
-        gram = gram + stored_gram(d, new_only, codes, PARAMS, 32)
+        gram = gram + _stored_gram(d, new_only, codes, PARAMS, chunk_size=32)
         store, _ = append_samples(store, tr)
-        d1, info = grow_dictionary(d, tr.obs, codes[tr.action], jnp.ones(60, bool), PARAMS, 1e-2,
-                                   1e-8)
+        d1, info = _grow(d, tr.obs, codes[tr.action], jnp.ones(60, bool), PARAMS, 1e-2,
+                         1e-8)
         assert int(info.added) > block or int(d1.count) == capacity  # several blocks
-        gram = extend_gram(gram, d1, d.count, store, codes, PARAMS, 32, block=block)
+        gram = _extend_gram(gram, d1, d.count, store, codes, PARAMS, chunk_size=32, block=block)
         d = d1
-        full = stored_gram(d, store, codes, PARAMS, 32)
+        full = _stored_gram(d, store, codes, PARAMS, chunk_size=32)
         np.testing.assert_allclose(gram, full, rtol=0, atol=1e-10 * float(jnp.abs(full).max()))
         m = int(d.count)
         np.testing.assert_allclose(gram[:m, :m], np_whitened_gram(d, store), rtol=0,

@@ -1,5 +1,6 @@
 """Property tests over random shapes and values for the core operators (hypothesis)."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -9,7 +10,12 @@ from conftest import enable_x64  # noqa: E402
 from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from kdpp_jax.dictionary import ald_novelty, empty_dictionary, grow_dictionary  # noqa: E402
+from kdpp_jax.dictionary import (  # noqa: E402
+    ald_novelty,
+    dictionary_kernel,
+    empty_dictionary,
+    grow_dictionary,
+)
 from kdpp_jax.dpp import boltzmann_softmax  # noqa: E402
 from kdpp_jax.kernels import KernelParams  # noqa: E402
 from kdpp_jax.preferences import action_preferences  # noqa: E402
@@ -18,7 +24,17 @@ from kdpp_jax.regression import normal_equations, solve_dual_weights  # noqa: E4
 SETTINGS = settings(max_examples=15, deadline=None)
 # a few sizes only, so the jitted functions compile once per size and examples stay cheap
 SIZES = st.sampled_from([4, 16, 40])
-_grow = __import__("jax").jit(grow_dictionary)
+_grow = jax.jit(grow_dictionary)
+_novelty = jax.jit(ald_novelty)
+_preferences = jax.jit(action_preferences)
+
+
+@jax.jit
+def _solve(d, s, a, y, params, sigma):
+    """The regression of the solve test, jitted (one compilation per sample count)."""
+    eqs = normal_equations(d.chol, dictionary_kernel(d, s, a, params), y)
+    alpha, info = solve_dual_weights(d.chol, eqs, sigma)
+    return eqs, alpha, info
 
 
 @SETTINGS
@@ -51,9 +67,10 @@ def test_ald_novelty_in_unit_interval(seed, n, ds, ls):
         d, params, rng = random_dictionary(seed, n, ds, ls, 48)
         q = rng.uniform(-3, 3, size=(10, ds))
         qa = rng.integers(-1, 2, size=(10, 1)).astype(float)
-        nov = np.asarray(ald_novelty(d, q, qa, params))
-        # the dictionary's own points have (almost) no novelty left
-        own = np.asarray(ald_novelty(d, d.states[: int(d.count)], d.actions[: int(d.count)], params))
+        nov = np.asarray(_novelty(d, q, qa, params))
+        # the dictionary's own points have (almost) no novelty left (every slot is evaluated, so
+        # the shape is the same in every example; the padded ones are dropped after)
+        own = np.asarray(_novelty(d, d.states, d.actions, params))[: int(d.count)]
     assert np.all(nov >= -1e-9) and np.all(nov <= 1.0 + 1e-12)
     assert np.all(own <= 1e-6)
 
@@ -63,14 +80,10 @@ def test_ald_novelty_in_unit_interval(seed, n, ds, ls):
 def test_solve_residual_small(seed, n, sigma):
     with enable_x64():
         d, params, rng = random_dictionary(seed, n, 2, 1.0, 48)
-        from kdpp_jax.dictionary import dictionary_kernel
-
         s = rng.uniform(-2, 2, size=(n, 2))
         a = rng.integers(-1, 2, size=(n, 1)).astype(float)
-        knm = dictionary_kernel(d, s, a, params)
         y = jnp.asarray(rng.normal(size=n))
-        eqs = normal_equations(d.chol, knm, y)
-        alpha, info = solve_dual_weights(d.chol, eqs, sigma)
+        eqs, alpha, info = _solve(d, s, a, y, params, sigma)
         beta = d.chol.T @ alpha
         system = eqs.gram + sigma**2 * jnp.eye(48)
         res = np.linalg.norm(np.asarray(system @ beta - eqs.rhs))
@@ -91,6 +104,6 @@ def test_padding_never_changes_preferences(seed, n, extra):
         alpha_big = jnp.concatenate([alpha[:m], jnp.asarray(rng.normal(size=48 + extra - m))])
         codes = jnp.asarray([[-1.0], [0.0], [1.0]])
         q = jnp.asarray(rng.uniform(-2, 2, size=(5, 3)))
-        a = action_preferences(q, d, alpha, codes, params)
-        b = action_preferences(q, big, alpha_big, codes, params)
+        a = _preferences(q, d, alpha, codes, params)
+        b = _preferences(q, big, alpha_big, codes, params)
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12)
