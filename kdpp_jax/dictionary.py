@@ -162,16 +162,38 @@ def pallas_probe_block(dtype, b: int = GROWTH_BLOCK):
     return s, offered, scalars
 
 
+def run_concrete(f, *args):
+    """``f(*args)`` as numpy arrays, on concrete ``args``, even when called inside a trace: the
+    function is lowered and compiled ahead of time and the executable called directly, so nothing
+    is staged into the enclosing program (the backend probes run this way)."""
+    out = jax.jit(f).lower(*args).compile()(*args)
+    return jax.tree_util.tree_map(np.asarray, out)
+
+
 @functools.lru_cache(maxsize=None)
 def pallas_agrees(dtype_name: str, interpret: bool = False) -> bool:
     """Whether :func:`block_ald_pallas` compiles, runs and agrees with :func:`block_ald` here
-    (probed once per dtype on :func:`pallas_probe_block`); warns and returns False if not."""
+    (probed once per dtype on :func:`pallas_probe_block`); warns and returns False if not.
+
+    The first call usually comes from inside a trace (``grow_dictionary`` under the learner's
+    ``jit``/``vmap``), where every ``jnp`` operation would be staged and the comparison could not be
+    read; the probe's inputs are built eagerly there and both forms run ahead-of-time compiled
+    (:func:`run_concrete`), so it answers the same inside a trace as outside. The kernel is also
+    probed under ``vmap`` (two blocks, the second with the offers reversed), as the learner runs
+    it for many seeds at once."""
     try:
-        args = pallas_probe_block(dtype_name)
-        lb, flags = jax.jit(functools.partial(block_ald_pallas, interpret=interpret))(*args)
-        lb_ref, flags_ref = jax.jit(block_ald)(*args)
+        with jax.ensure_compile_time_eval():
+            s, offered, scalars = pallas_probe_block(dtype_name)
+            two = (jnp.stack([s, s]), jnp.stack([offered, offered[::-1]]),
+                   jnp.stack([scalars, scalars]))
+        kernel = functools.partial(block_ald_pallas, interpret=interpret)
         tol = 1e-4 if jnp.dtype(dtype_name).itemsize < 8 else 1e-10
-        agree = bool(jnp.all(flags == flags_ref)) and bool(jnp.allclose(lb, lb_ref, atol=tol))
+        agree = True
+        for f, args in ((kernel, (s, offered, scalars)), (jax.vmap(kernel), two)):
+            lb, flags = run_concrete(f, *args)
+            lb_ref, flags_ref = run_concrete(jax.vmap(block_ald) if args is two else block_ald,
+                                             *args)
+            agree &= bool(np.all(flags == flags_ref)) and bool(np.allclose(lb, lb_ref, atol=tol))
         if not agree:
             warnings.warn("the Pallas growth kernel disagrees with the XLA form here; using the "
                           "XLA form", RuntimeWarning, stacklevel=3)

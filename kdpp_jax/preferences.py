@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from kdpp_jax.dictionary import Dictionary
+from kdpp_jax.dictionary import Dictionary, run_concrete
 from kdpp_jax.kernels import HIGHEST, KernelParams, action_gram, product_gram, state_gram
 
 
@@ -168,26 +168,31 @@ def action_preferences_fused(states, d: Dictionary, alpha, action_codes, params,
 @functools.lru_cache(maxsize=None)
 def fused_agrees(dtype_name: str, interpret: bool = False) -> bool:
     """Whether :func:`action_preferences_fused` compiles, runs and agrees with the XLA form here
-    (once per dtype, on 200 states x 21 actions x 100 points); warns and returns False if not."""
+    (once per dtype, on 200 states x 21 actions x 100 points); warns and returns False if not.
+    Answers the same inside a trace as outside (:func:`kdpp_jax.dictionary.run_concrete`)."""
     try:
-        rng = np.random.default_rng(0)
-        dt = jnp.dtype(dtype_name)
-        s = jnp.asarray(rng.normal(size=(200, 5)), dt)
-        codes = jnp.asarray(rng.integers(-1, 2, size=(21, 3)), dt)
-        d = Dictionary(jnp.asarray(rng.normal(size=(128, 5)), dt), codes[rng.integers(0, 21, 128)],
-                       jnp.eye(1, dtype=dt), jnp.asarray(100, jnp.int32))
-        alpha = jnp.asarray(rng.normal(size=128), dt)
-        p = KernelParams(1.5, 2.0)
-        out = jax.jit(functools.partial(action_preferences_fused, interpret=interpret))(
-            s, d, alpha, codes, p)
-        ref = jax.jit(action_preferences)(s, d, alpha, codes, p)
-        err = float(jnp.max(jnp.abs(out - ref)) / jnp.max(jnp.abs(ref)))
-        agree = err < (1e-5 if dt.itemsize < 8 else 1e-12)
-        if not agree:
-            warnings.warn(f"the fused preferences kernel disagrees with the XLA form here "
-                          f"(relative error {err:.1e})", RuntimeWarning, stacklevel=2)
-        return agree
+        return _fused_probe(dtype_name, interpret)
     except Exception as e:  # noqa: BLE001 - any lowering failure means: not available here
         warnings.warn(f"the fused preferences kernel does not run here ({type(e).__name__}: {e})",
                       RuntimeWarning, stacklevel=2)
         return False
+
+
+def _fused_probe(dtype_name: str, interpret: bool) -> bool:
+    """The probe of :func:`fused_agrees`."""
+    rng = np.random.default_rng(0)
+    dt = np.dtype(jnp.dtype(dtype_name))
+    s = rng.normal(size=(200, 5)).astype(dt)
+    codes = rng.integers(-1, 2, size=(21, 3)).astype(dt)
+    d = Dictionary(rng.normal(size=(128, 5)).astype(dt), codes[rng.integers(0, 21, 128)],
+                   np.eye(1, dtype=dt), np.asarray(100, np.int32))
+    alpha = rng.normal(size=128).astype(dt)
+    args = (s, d, alpha, codes, KernelParams(dt.type(1.5), dt.type(2.0)))
+    out = run_concrete(functools.partial(action_preferences_fused, interpret=interpret), *args)
+    ref = run_concrete(action_preferences, *args)
+    err = float(np.max(np.abs(out - ref)) / np.max(np.abs(ref)))
+    agree = err < (1e-5 if dt.itemsize < 8 else 1e-12)
+    if not agree:
+        warnings.warn(f"the fused preferences kernel disagrees with the XLA form here "
+                      f"(relative error {err:.1e})", RuntimeWarning, stacklevel=3)
+    return agree

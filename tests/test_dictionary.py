@@ -167,6 +167,24 @@ def test_growth_block_kernel_matches_xla(x64, rng):
                                atol=1e-12)
 
 
+def test_pallas_probe_answers_inside_a_trace(x64):
+    """The probe's first call comes from grow_dictionary under the learner's jit: there it must
+    still run and compare concrete values (it once failed there and always chose the XLA form)."""
+    import kdpp_jax.dictionary as dictionary
+
+    dictionary.pallas_agrees.cache_clear()
+    seen = []
+
+    @jax.jit
+    def traced(x):
+        seen.append(dictionary.pallas_agrees("float64", interpret=True))
+        return x
+
+    traced(1.0)
+    assert seen == [True]
+    dictionary.pallas_agrees.cache_clear()
+
+
 def test_pallas_probe_checks_agreement(x64, monkeypatch):
     """The probe that makes the Pallas kernel the GPU default: its block adds some candidates and
     rejects others, the interpreted kernel passes it, and a kernel that disagrees is refused."""

@@ -96,4 +96,9 @@ def test_fused_kernel_equals_reference_with_padding_and_tiles(x64, rng):
 def test_fused_probe_agrees_in_interpret_mode(x64):
     from kdpp_jax.preferences import fused_agrees
 
+    fused_agrees.cache_clear()
     assert fused_agrees("float64", interpret=True)
+    fused_agrees.cache_clear()  # and from inside a trace, where it must still see concrete values
+    seen = []
+    jax.jit(lambda x: seen.append(fused_agrees("float64", interpret=True)) or x)(1.0)
+    assert seen == [True]
