@@ -189,10 +189,10 @@ def pallas_agrees(dtype_name: str, interpret: bool = False) -> bool:
         kernel = functools.partial(block_ald_pallas, interpret=interpret)
         tol = 1e-4 if jnp.dtype(dtype_name).itemsize < 8 else 1e-10
         agree = True
-        for f, args in ((kernel, (s, offered, scalars)), (jax.vmap(kernel), two)):
+        for f, ref, args in ((kernel, block_ald, (s, offered, scalars)),
+                             (jax.vmap(kernel), jax.vmap(block_ald), two)):
             lb, flags = run_concrete(f, *args)
-            lb_ref, flags_ref = run_concrete(jax.vmap(block_ald) if args is two else block_ald,
-                                             *args)
+            lb_ref, flags_ref = run_concrete(ref, *args)
             agree &= bool(np.all(flags == flags_ref)) and bool(np.allclose(lb, lb_ref, atol=tol))
         if not agree:
             warnings.warn("the Pallas growth kernel disagrees with the XLA form here; using the "

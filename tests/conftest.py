@@ -9,6 +9,8 @@ import jax
 import numpy as np
 import pytest
 
+from kdpp_jax.dictionary import grow_dictionary
+
 # Many tests compile the same programs: the learner's iteration for the same tiny config in several
 # modules, and the kdpp-train subprocesses of the checkpoint, script and reproduce tests (a resumed
 # run compiles exactly what the run it resumes compiled). JAX's persistent compilation cache, in a
@@ -58,6 +60,10 @@ def enable_x64():
     if ctx is None:
         from jax.experimental import enable_x64 as ctx
     return ctx()
+
+
+#: grow_dictionary jitted, as the learner runs it (its eager dispatch is slow): the tests' set-up
+jit_grow = jax.jit(grow_dictionary)
 
 
 @pytest.fixture(params=[False, True], ids=["nojit", "jit"])

@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import TINY_TOML, enable_x64
+from conftest import TINY_TOML, enable_x64, jit_grow
 
 from envs.arm import PlanarArm
 from kdpp_jax.baselines import (
@@ -38,13 +38,11 @@ from kdpp_jax.baselines.lspi import (
 )
 from kdpp_jax.platform import batched_lapack_can_deadlock
 from kdpp_jax.config import AlgoConfig
-from kdpp_jax.dictionary import empty_dictionary, grow_dictionary
+from kdpp_jax.dictionary import empty_dictionary
 from kdpp_jax.kernels import KernelParams
 from kdpp_jax.learner import LearnerConfig, make_learner
 from kdpp_jax.preferences import action_preferences
 from kdpp_jax.samples import SampleStore
-
-_grow = jax.jit(grow_dictionary)  # jitted, as the learner runs it (eager dispatch is slow)
 
 PRODUCT_CODES = np.array([[i, j] for i in (-1.0, 0.0, 1.0) for j in (-1.0, 0.0, 1.0)])  # 9 actions
 
@@ -281,8 +279,8 @@ def test_klspi_gives_q_star_on_far_apart_points(x64, mdp):
 
     @jax.jit
     def solve(store):
-        d, _ = _grow(empty_dictionary(12, 1, 1, jnp.float64), store.obs[:10],
-                     codes[store.action[:10]], jnp.ones(10, bool), params, 1e-4, 1e-12)
+        d, _ = jit_grow(empty_dictionary(12, 1, 1, jnp.float64), store.obs[:10],
+                        codes[store.action[:10]], jnp.ones(10, bool), params, 1e-4, 1e-12)
         eqs, finite = klspi_normal_equations(
             d, store, codes, params, lambda st: jnp.asarray(pi)[(st[:, 0] / 10).astype(jnp.int32)],
             GAMMA, 8)
@@ -314,8 +312,8 @@ def test_klspi_at_gamma_zero_is_kdpp_regression(x64, rng):
 
     @jax.jit
     def solve(store):
-        d, _ = _grow(empty_dictionary(40, 2, 2, jnp.float64), store.obs[:40],
-                     codes[store.action[:40]], jnp.ones(40, bool), params, 1e-3, 1e-9)
+        d, _ = jit_grow(empty_dictionary(40, 2, 2, jnp.float64), store.obs[:40],
+                        codes[store.action[:40]], jnp.ones(40, bool), params, 1e-3, 1e-9)
         eqs, _ = klspi_normal_equations(d, store, codes, params,
                                         lambda st: jnp.zeros(len(st), jnp.int32), 0.0, 16)
         w = solve_klspi_weights(d.chol, eqs, sigma**2)

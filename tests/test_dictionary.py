@@ -4,12 +4,10 @@ import jax
 import jax.numpy as jnp
 import pytest
 import numpy as np
-from conftest import np_product_gram
+from conftest import jit_grow, np_product_gram
 
 from kdpp_jax.dictionary import ald_novelty, empty_dictionary, grow_dictionary
 from kdpp_jax.kernels import KernelParams
-
-_grow = jax.jit(grow_dictionary)  # jitted, as the learner runs it (eager dispatch is slow)
 
 PARAMS = KernelParams(1.5, 3.0)
 
@@ -62,19 +60,19 @@ def test_growth_matches_sequential_reference(x64, rng, maybe_jit, block, inner):
 
 def test_growth_in_two_batches_equals_one(x64, rng):
     s, a = candidates(rng)
-    one, _ = _grow(empty_dictionary(200, 3, 2, jnp.float64), s, a,
-                   jnp.ones(len(s), bool), PARAMS, 1e-3, 1e-8)
+    one, _ = jit_grow(empty_dictionary(200, 3, 2, jnp.float64), s, a,
+                      jnp.ones(len(s), bool), PARAMS, 1e-3, 1e-8)
     two = empty_dictionary(200, 3, 2, jnp.float64)
     for part in (slice(0, 50), slice(50, None)):
-        two, _ = _grow(two, s[part], a[part], jnp.ones(len(s[part]), bool), PARAMS, 1e-3, 1e-8)
+        two, _ = jit_grow(two, s[part], a[part], jnp.ones(len(s[part]), bool), PARAMS, 1e-3, 1e-8)
     assert int(one.count) == int(two.count)
     np.testing.assert_allclose(one.chol, two.chol, atol=1e-12)
 
 
 def test_novelty_matches_eq19(x64, rng, maybe_jit):
     s, a = candidates(rng, 40)
-    d, _ = _grow(empty_dictionary(64, 3, 2, jnp.float64), s[:20], a[:20],
-                 jnp.ones(20, bool), PARAMS, 1e-2, 1e-8)
+    d, _ = jit_grow(empty_dictionary(64, 3, 2, jnp.float64), s[:20], a[:20],
+                    jnp.ones(20, bool), PARAMS, 1e-2, 1e-8)
     m = int(d.count)
     ds, da = np.asarray(d.states[:m]), np.asarray(d.actions[:m])
     kmm = np_product_gram(ds, da, ds, da, 1.5, 3.0) + 1e-8 * np.eye(m)
@@ -92,10 +90,10 @@ def test_empty_dictionary_novelty_is_one():
 
 def test_capacity_does_not_change_result(x64, rng):
     s, a = candidates(rng)
-    small, _ = _grow(empty_dictionary(100, 3, 2, jnp.float64), s, a,
-                     jnp.ones(len(s), bool), PARAMS, 1e-3, 1e-8)
-    big, _ = _grow(empty_dictionary(300, 3, 2, jnp.float64), s, a,
-                   jnp.ones(len(s), bool), PARAMS, 1e-3, 1e-8)
+    small, _ = jit_grow(empty_dictionary(100, 3, 2, jnp.float64), s, a,
+                        jnp.ones(len(s), bool), PARAMS, 1e-3, 1e-8)
+    big, _ = jit_grow(empty_dictionary(300, 3, 2, jnp.float64), s, a,
+                      jnp.ones(len(s), bool), PARAMS, 1e-3, 1e-8)
     m = int(small.count)
     assert m == int(big.count) < 100
     np.testing.assert_allclose(small.chol[:m, :m], big.chol[:m, :m], atol=1e-13)
@@ -105,8 +103,8 @@ def test_capacity_does_not_change_result(x64, rng):
 def test_full_buffer_stops_adding_and_counts(x64, rng):
     s, a = candidates(rng)
     want, want_rejected = np_grow(s, a, 1e-3, 1e-8, capacity=10)
-    d, info = _grow(empty_dictionary(10, 3, 2, jnp.float64), s, a,
-                    jnp.ones(len(s), bool), PARAMS, 1e-3, 1e-8)
+    d, info = jit_grow(empty_dictionary(10, 3, 2, jnp.float64), s, a,
+                       jnp.ones(len(s), bool), PARAMS, 1e-3, 1e-8)
     assert int(d.count) == 10 and int(info.rejected_full) == want_rejected > 0
     np.testing.assert_allclose(d.states, s[want])
     kmm = np_product_gram(s[want], a[want], s[want], a[want], 1.5, 3.0) + 1e-8 * np.eye(10)
@@ -119,7 +117,7 @@ def test_buffer_filling_in_a_later_batch(x64, rng):
     d = empty_dictionary(30, 3, 2, jnp.float64)
     rejected = 0
     for part in (slice(0, 40), slice(40, None)):
-        d, info = _grow(d, s[part], a[part], jnp.ones(len(s[part]), bool), PARAMS, 1e-3, 1e-8)
+        d, info = jit_grow(d, s[part], a[part], jnp.ones(len(s[part]), bool), PARAMS, 1e-3, 1e-8)
         rejected += int(info.rejected_full)
     assert int(d.count) == 30 and rejected == want_rejected
     np.testing.assert_allclose(d.states, s[want])
@@ -130,7 +128,7 @@ def test_buffer_filling_in_a_later_batch(x64, rng):
 def test_invalid_samples_are_never_offered(x64, rng):
     s, a = candidates(rng, 30)
     valid = np.arange(30) % 2 == 0
-    d, _ = _grow(empty_dictionary(64, 3, 2, jnp.float64), s, a, valid, PARAMS, 1e-3, 1e-8)
+    d, _ = jit_grow(empty_dictionary(64, 3, 2, jnp.float64), s, a, valid, PARAMS, 1e-3, 1e-8)
     want, _ = np_grow(s[valid], a[valid], 1e-3, 1e-8, 64)
     np.testing.assert_allclose(d.states[: int(d.count)], s[valid][want])
 

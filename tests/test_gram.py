@@ -4,16 +4,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import np_product_gram
+from conftest import jit_grow, np_product_gram
 
-from kdpp_jax.dictionary import empty_dictionary, grow_dictionary
+from kdpp_jax.dictionary import empty_dictionary
 from kdpp_jax.gram import extend_gram, stored_gram
 from kdpp_jax.kernels import KernelParams
 from kdpp_jax.rollout import Transitions
 from kdpp_jax.samples import append_samples, empty_store
 
 # jitted, as the learner runs them (eager dispatch is slow)
-_grow = jax.jit(grow_dictionary)
 _stored_gram = jax.jit(stored_gram, static_argnames="chunk_size")
 _extend_gram = jax.jit(extend_gram, static_argnames=("chunk_size", "block"))
 
@@ -52,8 +51,8 @@ def test_extended_gram_matches_recomputation(x64, rng, capacity, block):
         new_only, _ = append_samples(empty_store(64, 3, jnp.float64), tr)
         gram = gram + _stored_gram(d, new_only, codes, PARAMS, chunk_size=32)
         store, _ = append_samples(store, tr)
-        d1, info = _grow(d, tr.obs, codes[tr.action], jnp.ones(60, bool), PARAMS, 1e-2,
-                         1e-8)
+        d1, info = jit_grow(d, tr.obs, codes[tr.action], jnp.ones(60, bool), PARAMS, 1e-2,
+                            1e-8)
         assert int(info.added) > block or int(d1.count) == capacity  # several blocks
         gram = _extend_gram(gram, d1, d.count, store, codes, PARAMS, chunk_size=32, block=block)
         d = d1

@@ -107,13 +107,11 @@ def test_learner_never_imports_envs():
 def test_dpp_normal_equations_match_dense_reference(x64, rng):
     """Lines 16-20 streamed over chunks (the last one partly padding) against a dense float64
     evaluation of Eq. 9 and the subset-of-regressors solve."""
-    from conftest import np_product_gram
+    from conftest import jit_grow, np_product_gram
 
-    from kdpp_jax.dictionary import empty_dictionary, grow_dictionary
+    from kdpp_jax.dictionary import empty_dictionary
     from kdpp_jax.kernels import KernelParams
     from kdpp_jax.learner import dpp_normal_equations
-
-    _grow = jax.jit(grow_dictionary)
     from kdpp_jax.regression import solve_dual_weights
 
     params, gamma, eta, sigma = KernelParams(1.0, 2.0), 0.9, 0.5, 0.1
@@ -123,8 +121,8 @@ def test_dpp_normal_equations_match_dense_reference(x64, rng):
     nxt = obs + rng.normal(scale=0.1, size=(n, 2))
     act = rng.integers(0, 3, size=n)
     rew = rng.normal(size=n)
-    d, _ = _grow(empty_dictionary(64, 2, 1, jnp.float64), obs, codes[act], jnp.ones(n, bool),
-                 params, 1e-3, 1e-9)
+    d, _ = jit_grow(empty_dictionary(64, 2, 1, jnp.float64), obs, codes[act], jnp.ones(n, bool),
+                    params, 1e-3, 1e-9)
     m = int(d.count)
     alpha = jnp.asarray(np.concatenate([rng.normal(size=m), np.zeros(64 - m)]))
     pad = lambda x: np.concatenate([x, np.zeros((cap - n,) + x.shape[1:], x.dtype)])  # noqa: E731

@@ -1,13 +1,11 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
-from conftest import np_product_gram
+from conftest import jit_grow, np_product_gram
 
-from kdpp_jax.dictionary import empty_dictionary, grow_dictionary
+from kdpp_jax.dictionary import empty_dictionary
 from kdpp_jax.kernels import KernelParams
 from kdpp_jax.preferences import action_preferences, action_preferences_direct
-
-_grow = jax.jit(grow_dictionary)  # jitted, as the learner runs it (eager dispatch is slow)
 
 PARAMS = KernelParams(1.2, 3.0)
 
@@ -16,8 +14,8 @@ def setup(rng, capacity=64, dtype=jnp.float64):
     codes = np.array([[i, j] for i in (-1, 0, 1) for j in (-1, 0, 1)], float)  # 9 actions
     s = rng.uniform(-1, 1, size=(60, 3))
     a = codes[rng.integers(0, 9, size=60)]
-    d, _ = _grow(empty_dictionary(capacity, 3, 2, dtype), s, a, jnp.ones(60, bool),
-                 PARAMS, 1e-3, 1e-9)
+    d, _ = jit_grow(empty_dictionary(capacity, 3, 2, dtype), s, a, jnp.ones(60, bool),
+                    PARAMS, 1e-3, 1e-9)
     alpha = jnp.asarray(rng.normal(size=capacity), dtype)  # garbage in padding must be ignored
     return d, alpha, codes
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 hypothesis = pytest.importorskip("hypothesis")
-from conftest import enable_x64  # noqa: E402
+from conftest import enable_x64, jit_grow  # noqa: E402
 from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
@@ -14,7 +14,6 @@ from kdpp_jax.dictionary import (  # noqa: E402
     ald_novelty,
     dictionary_kernel,
     empty_dictionary,
-    grow_dictionary,
 )
 from kdpp_jax.dpp import boltzmann_softmax  # noqa: E402
 from kdpp_jax.kernels import KernelParams  # noqa: E402
@@ -24,7 +23,6 @@ from kdpp_jax.regression import normal_equations, solve_dual_weights  # noqa: E4
 SETTINGS = settings(max_examples=15, deadline=None)
 # a few sizes only, so the jitted functions compile once per size and examples stay cheap
 SIZES = st.sampled_from([4, 16, 40])
-_grow = jax.jit(grow_dictionary)
 _novelty = jax.jit(ald_novelty)
 _preferences = jax.jit(action_preferences)
 
@@ -54,8 +52,8 @@ def random_dictionary(seed, n, ds, ls, capacity):
     s = rng.uniform(-2, 2, size=(n, ds))
     a = rng.integers(-1, 2, size=(n, 1)).astype(float)
     params = KernelParams(ls, 2.0)
-    d, _ = _grow(empty_dictionary(capacity, ds, 1, jnp.float64), s, a, np.ones(n, bool),
-                 params, 1e-4, 1e-9)
+    d, _ = jit_grow(empty_dictionary(capacity, ds, 1, jnp.float64), s, a, np.ones(n, bool),
+                    params, 1e-4, 1e-9)
     return d, params, rng
 
 

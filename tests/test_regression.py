@@ -1,9 +1,8 @@
-import jax
 import jax.numpy as jnp
 import numpy as np
-from conftest import enable_x64, np_product_gram
+from conftest import enable_x64, jit_grow, np_product_gram
 
-from kdpp_jax.dictionary import empty_dictionary, grow_dictionary
+from kdpp_jax.dictionary import empty_dictionary
 from kdpp_jax.kernels import KernelParams
 from kdpp_jax.regression import (
     add_normal_equations,
@@ -14,14 +13,13 @@ from kdpp_jax.regression import (
 )
 
 PARAMS = KernelParams(1.0, 2.0)
-_grow = jax.jit(grow_dictionary)  # set-up of every problem: one compilation per size
 
 
 def problem(rng, capacity, n=80, pad_rows=0):
     s = rng.uniform(-1, 1, size=(n, 2))
     a = rng.integers(-1, 2, size=(n, 1)).astype(float)
-    d, _ = _grow(empty_dictionary(capacity, 2, 1, jnp.float64), s, a,
-                 jnp.ones(n, bool), PARAMS, 1e-3, 1e-9)
+    d, _ = jit_grow(empty_dictionary(capacity, 2, 1, jnp.float64), s, a,
+                    jnp.ones(n, bool), PARAMS, 1e-3, 1e-9)
     knm = np.asarray(np_product_gram(s, a, np.asarray(d.states), np.asarray(d.actions), 1.0, 2.0))
     knm[:, int(d.count):] = 0.0
     y = np.sin(3 * s[:, 0]) + 0.5 * a[:, 0] + 0.01 * rng.normal(size=n)
