@@ -158,7 +158,8 @@ def pallas_probe_block(dtype, b: int = GROWTH_BLOCK):
     x = rng.standard_normal((b, 3))
     s = jnp.asarray(np.exp(-0.5 * np.sum((x[:, None] - x[None]) ** 2, -1)), dtype)
     offered = jnp.asarray(rng.random(b) < 0.8, dtype)
-    scalars = jnp.zeros((max(b, 4),), dtype).at[:4].set(jnp.asarray([1e-2, 1e-6, b - 4, 1.0]))
+    scalars = jnp.zeros((max(b, 4),), dtype).at[:4].set(
+        jnp.asarray([1e-2, 1e-6, b - 4, 1.0], dtype))
     return s, offered, scalars
 
 

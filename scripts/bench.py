@@ -28,6 +28,7 @@ grid is in ``SIZES``; ``--quick`` shrinks everything to run on a laptop CPU in a
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import subprocess
@@ -335,9 +336,9 @@ def bench_update(quick: bool) -> list[dict]:
         h, params = state.hyper, x["params"]
         codes = learner.action_codes
 
-        def growth(d, new):
+        def growth(d, new, inner=None):
             return grow_dictionary(d, new.obs, codes[new.action], jnp.ones(new.action.shape, bool),
-                                   params, h.tol, h.jitter)
+                                   params, h.tol, h.jitter, inner=inner)
 
         def update(state, new):
             d, info = growth(state.dictionary, new)
@@ -349,6 +350,12 @@ def bench_update(quick: bool) -> list[dict]:
         d1, _ = grow_jit(state.dictionary, new)
         samples = append_samples(state.samples, new)[0]
         parts = {"dictionary growth": (grow_jit, (state.dictionary, new))}
+        if jax.default_backend() == "gpu":  # both in-block forms side by side
+            from kdpp_jax.dictionary import pallas_agrees
+
+            for inner in ("xla", "pallas") if pallas_agrees(name) else ("xla",):
+                parts[f"  growth, {inner} in-block pass"] = (
+                    jax.jit(functools.partial(growth, inner=inner)), (state.dictionary, new))
 
         def equations(d1, alpha, samples):
             return learner.normal_equations(d1, alpha, samples, params, h.gamma, h.eta)
@@ -431,6 +438,130 @@ def bench_update(quick: bool) -> list[dict]:
     errs["fitted_values_float64_vs_reference"] = rel_err(knm[:, :m] @ r64["alpha"][:m], fit_ref)
     rows.append(errs)
     print(f"  update errors {json.dumps(errs)}", file=sys.stderr, flush=True)
+    return rows
+
+
+# ---------------------------------------------------------------------------------------------
+# the learner at scale: N = 1e6 stored samples, M = 2e4 dictionary points
+
+def scale_inputs(n, m, b, new_points, ds, da, num_actions, chunk, dtype, seed=0):
+    """A learner state at scale, without running the N / b iterations that would fill it: a store
+    of ``n`` random transitions (``b`` of them this iteration's), a dictionary of ``m`` random
+    points with its true factor, of which the last ``new_points`` were added this iteration, and
+    random alpha. ``P P^T`` over the older samples and points is computed once (the part that the
+    kept ``P P^T`` saves each iteration, timed separately)."""
+    import types
+
+    import jax
+    import jax.numpy as jnp
+
+    from kdpp_jax.dictionary import Dictionary
+    from kdpp_jax.kernels import KernelParams, product_gram
+    from kdpp_jax.learner import LearnerConfig, make_learner
+    from kdpp_jax.rollout import Transitions
+    from kdpp_jax.samples import SampleStore
+
+    params = KernelParams(4.0, 4.0)  # wide enough that K_MM is not nearly the identity
+    rng = np.random.default_rng(seed)
+    cap_m = -(-m // 512) * 512
+    codes = jnp.asarray(rng.integers(-1, 2, size=(num_actions, da)), dtype)
+    states = np.zeros((cap_m, ds))
+    states[:m] = rng.normal(size=(m, ds))
+    acts = np.zeros((cap_m, da))
+    acts[:m] = np.asarray(codes)[rng.integers(0, num_actions, size=m)]
+    states, acts = jnp.asarray(states, dtype), jnp.asarray(acts, dtype)
+
+    @jax.jit
+    def factor(states, acts):
+        live = jnp.arange(cap_m) < m
+        k = product_gram(states, acts, states, acts, params, jax.lax.Precision.HIGHEST)
+        k = jnp.where(live[:, None] & live[None, :], k, 0.0) + 1e-6 * jnp.diag(live)
+        return jnp.linalg.cholesky(jnp.where(live[:, None] | live[None, :], k,
+                                             jnp.eye(cap_m, dtype=dtype)))
+
+    chol1 = factor(states, acts)
+    m0 = m - new_points
+    keep = (jnp.arange(cap_m) < m0)
+    chol0 = jnp.where(keep[:, None] & keep[None, :], chol1, jnp.eye(cap_m, dtype=dtype))
+    d1 = Dictionary(states, acts, chol1, jnp.asarray(m, jnp.int32))
+    d0 = Dictionary(states, acts, chol0, jnp.asarray(m0, jnp.int32))
+    cap_n = -(-n // chunk) * chunk
+    obs = np.zeros((cap_n, ds))
+    obs[:n] = rng.normal(size=(n, ds))
+    nxt = np.zeros((cap_n, ds))
+    nxt[:n] = obs[:n] + 0.1 * rng.normal(size=(n, ds))
+    action = np.zeros(cap_n, np.int32)
+    action[:n] = rng.integers(0, num_actions, size=n)
+    reward = np.zeros(cap_n)
+    reward[:n] = -np.sum(obs[:n] ** 2, axis=1)
+    store = SampleStore(jnp.asarray(obs, dtype), jnp.asarray(action), jnp.asarray(reward, dtype),
+                        jnp.asarray(nxt, dtype), jnp.asarray(n, jnp.int32))
+    new = Transitions(store.obs[n - b:n], store.action[n - b:n], store.reward[n - b:n],
+                      store.next_obs[n - b:n])
+    cfg = LearnerConfig(dictionary_capacity=cap_m, chunk_size=chunk, num_trajectories=b // 50,
+                        steps_per_trajectory=50, max_iterations=-(-n // b), tol=1e-4,
+                        state_length_scale=params.state_length_scale,
+                        action_length_scale=params.action_length_scale)
+    env = types.SimpleNamespace(action_codes=codes, observation_size=ds)
+    learner = make_learner(env, cfg, dtype=dtype)
+    alpha = jnp.asarray(np.where(np.arange(cap_m) < m, rng.normal(size=cap_m), 0.0), dtype)
+    old = store._replace(count=jnp.asarray(n - b, jnp.int32))
+    state = learner.init()._replace(dictionary=d0, samples=old, alpha=alpha)
+    return dict(learner=learner, state=state, d1=d1, store=store, new=new, params=params,
+                sizes=dict(n=n, m=m, b=b, new_points=new_points, actions=num_actions, ds=ds,
+                           capacity_n=cap_n, capacity_m=cap_m, chunk=chunk))
+
+
+def bench_scale(quick: bool) -> list[dict]:
+    """One iteration's regression at N = 1e6 stored samples and M = 2e4 dictionary points
+    (float64, as the learner runs by default): the kept ``P P^T`` updated with the iteration's
+    samples and points, the targets and ``P y`` over all N, the M x M solve; and, once, ``P P^T``
+    from scratch (what keeping it saves). Peak device memory is read from the allocator."""
+    import jax
+    import jax.numpy as jnp
+
+    n, m, b, new_points, chunk = (20000, 1000, 1000, 128, 2048) if quick else (
+        1_000_000, 20000, 1000, 128, 8192)
+    x = scale_inputs(n, m, b, new_points, 24, 12, 41, chunk, jnp.float64)
+    learner, state, d1, store, new = x["learner"], x["state"], x["d1"], x["store"], x["new"]
+    h, params = state.hyper, x["params"]
+    stats = getattr(jax.devices()[0], "memory_stats", lambda: None)
+    gram_fn = jax.jit(lambda st: learner.full_gram(st))
+    rows = []
+
+    def row(part, f, args, once=False):
+        if once:  # one call, compilation included (it is seconds against a sub-second compile)
+            t0 = time.perf_counter()
+            jax.block_until_ready(f(*args))
+            t = first = time.perf_counter() - t0
+        else:
+            t, first = timeit(f, *args, repeats=5, budget_s=30.0)
+        mem = stats() or {}
+        rows.append(dict(bench="scale", dtype="float64", part=part, seconds=t, first_call_s=first,
+                         once=once, peak_bytes_in_use=mem.get("peak_bytes_in_use"), **x["sizes"]))
+        print(f"  scale {part:44s} {t * 1e3:10.1f} ms", file=sys.stderr, flush=True)
+
+    # the kept P P^T's values do not change the time of anything below (its correctness at hand
+    # size is bench update's gram_update_vs_recomputed and tests/test_gram.py), so it starts at 0
+    # rather than from a second from-scratch pass
+    row("P P^T from scratch (all N, all M; replaced)", gram_fn,
+        (state._replace(dictionary=d1, samples=store),), once=True)
+
+    def regression(state, d1, store, new):
+        return learner.regression(state, d1, store, new, jnp.array(True))[0]
+
+    def gram_update(state, d1, store, new):
+        return learner.update_gram(state.gram, state.dictionary, d1, store, new, True, params)
+
+    def targets(d1, alpha, store):
+        return learner.targets(d1, alpha, store, params, h.gamma, h.eta)[0]
+
+    row("P P^T update (b new samples, new points)", jax.jit(gram_update), (state, d1, store, new))
+    row("targets + K_MN y (per sweep)", jax.jit(targets), (d1, state.alpha, store))
+    row("regression: update + sweep + factor + solve", jax.jit(regression),
+        (state, d1, store, new))
+    rows.append(dict(bench="scale_memory", analytic_bytes=int(8 * (3 * x["sizes"]["capacity_m"] ** 2
+                     + 2 * chunk * x["sizes"]["capacity_m"])), **x["sizes"]))
     return rows
 
 
@@ -553,6 +684,16 @@ def print_tables(device, ceilings, rows):
         if r["bench"] == "update_errors":
             print("\nfloat32 vs float64: " + ", ".join(f"{k} {v}" for k, v in r.items()
                                                       if k != "bench"))
+    sc = [r for r in rows if r["bench"] == "scale"]
+    if sc:
+        s = sc[0]
+        print(f"\nat scale (float64), N = {s['n']} stored samples, M = {s['m']} dictionary points, "
+              f"{s['b']} new samples and {s['new_points']} new points, |A| = {s['actions']}")
+        print("\n| part | time (ms) | peak device memory (GB) |\n|---|---|---|")
+        for r in sc:
+            peak = r["peak_bytes_in_use"]
+            print(f"| {r['part']}{' (one call)' if r['once'] else ''} | {r['seconds'] * 1e3:.1f} | "
+                  f"{'-' if peak is None else f'{peak / 1e9:.2f}'} |")
     env_rows = [r for r in rows if r["bench"] in ("arm", "hand_mjx", "hand_c")]
     if env_rows:
         print("\n| env | dof / batch | steps/s | compile (s) |\n|---|---|---|---|")
@@ -595,7 +736,7 @@ def main(argv=None) -> int:
                    help="an override for one e2e config, e.g. hand:kdpp.max_iterations=4")
     args = p.parse_args(argv)
     parts = set(args.parts.split(","))
-    unknown = parts - {"ceilings", "prefs", "update", "envs", "e2e", "seeds"}
+    unknown = parts - {"ceilings", "prefs", "update", "scale", "envs", "e2e", "seeds"}
     if unknown:
         p.error(f"unknown parts {sorted(unknown)}")
 
@@ -617,6 +758,8 @@ def main(argv=None) -> int:
         rows += bench_preferences(sizes, ceilings, args.quick)
     if "update" in parts:
         rows += bench_update(args.quick)
+    if "scale" in parts:
+        rows += bench_scale(args.quick)
     if "envs" in parts:
         import bench_envs
 
