@@ -448,8 +448,8 @@ def scale_inputs(n, m, b, new_points, ds, da, num_actions, chunk, dtype, seed=0)
     """A learner state at scale, without running the N / b iterations that would fill it: a store
     of ``n`` random transitions (``b`` of them this iteration's), a dictionary of ``m`` random
     points with its true factor, of which the last ``new_points`` were added this iteration, and
-    random alpha. ``P P^T`` over the older samples and points is computed once (the part that the
-    kept ``P P^T`` saves each iteration, timed separately)."""
+    random alpha. The kept ``P P^T`` is left at the learner's initial zeros: its values do not
+    change the time of anything the benchmark runs."""
     import types
 
     import jax
@@ -472,16 +472,15 @@ def scale_inputs(n, m, b, new_points, ds, da, num_actions, chunk, dtype, seed=0)
     states, acts = jnp.asarray(states, dtype), jnp.asarray(acts, dtype)
 
     @jax.jit
-    def factor(states, acts):
+    def factor(states, acts):  # chol(K_MM + jitter I) on the points, identity on the padding
         live = jnp.arange(cap_m) < m
         k = product_gram(states, acts, states, acts, params, jax.lax.Precision.HIGHEST)
-        k = jnp.where(live[:, None] & live[None, :], k, 0.0) + 1e-6 * jnp.diag(live)
-        return jnp.linalg.cholesky(jnp.where(live[:, None] | live[None, :], k,
-                                             jnp.eye(cap_m, dtype=dtype)))
+        eye = jnp.eye(cap_m, dtype=dtype)
+        return jnp.linalg.cholesky(jnp.where(live[:, None] & live[None, :], k + 1e-6 * eye, eye))
 
     chol1 = factor(states, acts)
     m0 = m - new_points
-    keep = (jnp.arange(cap_m) < m0)
+    keep = jnp.arange(cap_m) < m0
     chol0 = jnp.where(keep[:, None] & keep[None, :], chol1, jnp.eye(cap_m, dtype=dtype))
     d1 = Dictionary(states, acts, chol1, jnp.asarray(m, jnp.int32))
     d0 = Dictionary(states, acts, chol0, jnp.asarray(m0, jnp.int32))
@@ -526,7 +525,7 @@ def bench_scale(quick: bool) -> list[dict]:
     learner, state, d1, store, new = x["learner"], x["state"], x["d1"], x["store"], x["new"]
     h, params = state.hyper, x["params"]
     stats = getattr(jax.devices()[0], "memory_stats", lambda: None)
-    gram_fn = jax.jit(lambda st: learner.full_gram(st))
+    gram_fn = jax.jit(learner.full_gram)
     rows = []
 
     def row(part, f, args, once=False):
@@ -560,8 +559,6 @@ def bench_scale(quick: bool) -> list[dict]:
     row("targets + K_MN y (per sweep)", jax.jit(targets), (d1, state.alpha, store))
     row("regression: update + sweep + factor + solve", jax.jit(regression),
         (state, d1, store, new))
-    rows.append(dict(bench="scale_memory", analytic_bytes=int(8 * (3 * x["sizes"]["capacity_m"] ** 2
-                     + 2 * chunk * x["sizes"]["capacity_m"])), **x["sizes"]))
     return rows
 
 
