@@ -1,13 +1,24 @@
 """Shared fixtures: float64 references and a with/without-jit parameter; one compilation cache
-for the whole session."""
+for the whole session; the CPU backend's cheaper code generation."""
 
 import os
 import shutil
 import tempfile
 
-import jax
-import numpy as np
-import pytest
+# Most of the suite's time on a 2-core machine is XLA compiling small programs that then run for
+# milliseconds. LLVM's optimisation level for the CPU backend is the cheap lever: level 0 cuts a
+# module's time by about 30% (tests/test_learner.py: 83 s -> 58 s, AMD EPYC 2 cores). XLA's own
+# HLO passes (fusion, layout, algebraic simplification) still run and float semantics are the
+# same (no fast-math at any level), so every tolerance holds unchanged. It must be in the
+# environment before jax starts its backend; the kdpp-train subprocesses inherit it. A user's own
+# setting of the flag is kept.
+_FAST_COMPILE = "--xla_backend_optimization_level=0"
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FAST_COMPILE).strip()
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 from kdpp_jax.dictionary import grow_dictionary
 

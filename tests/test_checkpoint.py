@@ -252,7 +252,8 @@ def test_sigint_saves_and_resumes(tmp_path, reference):
 def test_checkpoint_every_zero_saves_only_the_end(tmp_path):
     cfg = write(tmp_path, TINY6)
     out = tmp_path / "run"
-    code, text = run([cfg, "--seeds", 1, "--out", out, "--quiet", "--checkpoint-every", 0], out,
+    # 2 seeds, as the other runs here: the same program, so it comes from the compilation cache
+    code, text = run([cfg, "--seeds", 2, "--out", out, "--quiet", "--checkpoint-every", 0], out,
                      "every0.log")
     assert code == 0, text
     names = sorted(p.name for p in out.glob("ckpt-*.npz"))

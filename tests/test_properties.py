@@ -25,6 +25,7 @@ SETTINGS = settings(max_examples=15, deadline=None)
 SIZES = st.sampled_from([4, 16, 40])
 _novelty = jax.jit(ald_novelty)
 _preferences = jax.jit(action_preferences)
+_softmax = jax.jit(boltzmann_softmax)  # a few shapes (the edge cases 1 row, 1 action among them)
 
 
 @jax.jit
@@ -36,12 +37,12 @@ def _solve(d, s, a, y, params, sigma):
 
 
 @SETTINGS
-@given(rows=st.integers(1, 6), actions=st.integers(1, 30), scale=st.floats(1e-3, 1e6),
+@given(rows=st.sampled_from([1, 3, 6]), actions=st.sampled_from([1, 2, 30]), scale=st.floats(1e-3, 1e6),
        eta=st.floats(0.0, 1e3), seed=st.integers(0, 2**31 - 1))
 def test_softmax_operator_between_min_and_max(rows, actions, scale, eta, seed):
     psi = np.random.default_rng(seed).normal(size=(rows, actions)) * scale
     with enable_x64():
-        out = np.asarray(boltzmann_softmax(jnp.asarray(psi), eta))
+        out = np.asarray(_softmax(jnp.asarray(psi), eta))
     tol = 1e-9 * scale
     assert np.all(np.isfinite(out))
     assert np.all(out >= psi.min(1) - tol) and np.all(out <= psi.max(1) + tol)
@@ -77,8 +78,8 @@ def test_ald_novelty_in_unit_interval(seed, n, ds, ls):
 @given(seed=st.integers(0, 2**31 - 1), n=SIZES, sigma=st.floats(1e-3, 1.0))
 def test_solve_residual_small(seed, n, sigma):
     with enable_x64():
-        d, params, rng = random_dictionary(seed, n, 2, 1.0, 48)
-        s = rng.uniform(-2, 2, size=(n, 2))
+        d, params, rng = random_dictionary(seed, n, 3, 1.0, 48)  # 3-D: the growth compiled above
+        s = rng.uniform(-2, 2, size=(n, 3))
         a = rng.integers(-1, 2, size=(n, 1)).astype(float)
         y = jnp.asarray(rng.normal(size=n))
         eqs, alpha, info = _solve(d, s, a, y, params, sigma)

@@ -12,23 +12,22 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kdpp_jax import config as kdpp_config
-
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scripts" / "reproduce.py"
 BEGIN, END = "<!-- reproduce:begin -->", "<!-- reproduce:end -->"
 TITLE = "## The arm: Section IV reproduction"
 LABEL = {"kdpp": "KDPP", "klspi": "KLSPI", "dpp": "DPP", "lspi": "LSPI"}
-# the baselines exist once the library has an [algo] section; until then only KDPP runs
-ALGOS = ["kdpp"] + (["klspi", "dpp", "lspi"] if hasattr(kdpp_config, "AlgoConfig") else [])
+# One learner that runs (KDPP) and two that stop as intractable (DPP, LSPI). KLSPI runs through
+# kdpp-train exactly as KDPP does (tests/test_baselines.py runs it end to end); in this grid it would
+# only add a compilation, about 15 s on 2 cores.
+ALGOS = ["kdpp", "dpp", "lspi"]
 # 2 iterations of 5-step trajectories. A capacity of 64 is below the 20 x 5 samples one arm4
 # iteration adds but above arm10_10x50's 10 x 5, so arm4 fails in kdpp-train's config check and
 # arm10_10x50 runs: a failure that comes first in the grid and must not stop it. DPP and LSPI get
 # a memory limit they exceed, so they stop as intractable, in about a second.
 TINY = ["--seeds", "2", "--set", "kdpp.max_iterations=2", "--set", "kdpp.steps_per_trajectory=5",
         "--set", "kdpp.test_steps=5", "--set", "kdpp.dictionary_capacity=64",
-        "--set", "kdpp.chunk_size=64"] + (["--set", "algo.max_dual_gb=1e-6"] if len(ALGOS) > 1
-                                          else [])
+        "--set", "kdpp.chunk_size=64", "--set", "algo.max_dual_gb=1e-6"]
 
 
 def reproduce(*args, timeout=300):
@@ -131,6 +130,7 @@ def test_reproduce_grid(tmp_path):
             assert row["dictionary_size_mean"] == pytest.approx(np.mean(summary["dictionary_size"]))
             assert row["s_per_iteration"] == summary["wall_s_per_iteration"]
     assert grid[("arm4", "kdpp")]["status"] == "failed"
+    assert rows["KLSPI"][1] == "not run"  # left out of this grid, and the table says so
     assert is_png(docs / "repro_learning_curves.png") and is_png(docs / "repro_dictionary_size.png")
 
     # a person's note survives; a second report replaces the block instead of adding one
