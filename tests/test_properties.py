@@ -37,8 +37,8 @@ def _solve(d, s, a, y, params, sigma):
 
 
 @SETTINGS
-@given(rows=st.sampled_from([1, 3, 6]), actions=st.sampled_from([1, 2, 30]), scale=st.floats(1e-3, 1e6),
-       eta=st.floats(0.0, 1e3), seed=st.integers(0, 2**31 - 1))
+@given(rows=st.sampled_from([1, 3, 6]), actions=st.sampled_from([1, 2, 30]),
+       scale=st.floats(1e-3, 1e6), eta=st.floats(0.0, 1e3), seed=st.integers(0, 2**31 - 1))
 def test_softmax_operator_between_min_and_max(rows, actions, scale, eta, seed):
     psi = np.random.default_rng(seed).normal(size=(rows, actions)) * scale
     with enable_x64():

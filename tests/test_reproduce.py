@@ -18,8 +18,8 @@ BEGIN, END = "<!-- reproduce:begin -->", "<!-- reproduce:end -->"
 TITLE = "## The arm: Section IV reproduction"
 LABEL = {"kdpp": "KDPP", "klspi": "KLSPI", "dpp": "DPP", "lspi": "LSPI"}
 # One learner that runs (KDPP) and two that stop as intractable (DPP, LSPI). KLSPI runs through
-# kdpp-train exactly as KDPP does (tests/test_baselines.py runs it end to end); in this grid it would
-# only add a compilation, about 15 s on 2 cores.
+# kdpp-train exactly as KDPP does (tests/test_baselines.py runs it end to end); in this grid it
+# would only add a compilation, about 15 s on 2 cores.
 ALGOS = ["kdpp", "dpp", "lspi"]
 # 2 iterations of 5-step trajectories. A capacity of 64 is below the 20 x 5 samples one arm4
 # iteration adds but above arm10_10x50's 10 x 5, so arm4 fails in kdpp-train's config check and
