@@ -200,8 +200,10 @@ def pallas_agrees(dtype_name: str, interpret: bool = False) -> bool:
                           "XLA form", RuntimeWarning, stacklevel=3)
         return agree
     except Exception as e:  # noqa: BLE001 - any lowering failure means: use the XLA form
-        warnings.warn(f"the Pallas growth kernel does not run here ({type(e).__name__}); "
-                      "using the XLA form", RuntimeWarning, stacklevel=3)
+        first = (str(e).strip().splitlines() or [""])[0][:300]
+        warnings.warn(f"the Pallas growth kernel does not run here for {dtype_name} "
+                      f"({type(e).__name__}: {first}); using the XLA form (the same result)",
+                      RuntimeWarning, stacklevel=3)
         return False
 
 

@@ -204,6 +204,7 @@ def test_pallas_probe_checks_agreement(x64, monkeypatch):
         assert not dictionary.pallas_agrees("float64", interpret=True)
     monkeypatch.setattr(dictionary, "block_ald_pallas", lambda *a, **k: 1 / 0)
     dictionary.pallas_agrees.cache_clear()
-    with pytest.warns(RuntimeWarning, match="does not run"):
+    with pytest.warns(RuntimeWarning, match=r"does not run here for float64 \(ZeroDivisionError: "
+                      r"division by zero\)"):
         assert not dictionary.pallas_agrees("float64", interpret=True)
     dictionary.pallas_agrees.cache_clear()
