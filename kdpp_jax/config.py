@@ -26,7 +26,9 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
+from kdpp_jax.kernels import FLOAT32_ALGORITHMS, MATMUL_PRECISIONS
 from kdpp_jax.learner import LearnerConfig
+from kdpp_jax.linalg import TRIANGULAR_SOLVES
 
 
 class ConfigError(ValueError):
@@ -37,8 +39,13 @@ class ConfigError(ValueError):
 class RunConfig:
     seed: int = 0
     seeds: int = 1
-    #: matmul precision of kernel and preference products: "highest" (true float32), "high", "default"
+    #: matmul precision of kernel and preference products: "highest" (true float32), "high",
+    #: "default", or (float32 runs only) one of XLA's split float32 algorithms "bf16x6", "bf16x3",
+    #: "tf32x3" (GPU only); see kdpp_jax.kernels and README "Numerics"
     precision: str = "highest"
+    #: the form of the learner's wide triangular solves against the dictionary factor: "xla" (one
+    #: solve) or "blocked" (matmuls and small diagonal solves); see kdpp_jax.linalg (KDPP only)
+    triangular_solve: str = "xla"
     #: run the whole learner in float64 (default; see README "Numerics": in float32 the whitened
     #: solve and the ALD test lose the accuracy the DPP recursion needs on CPU)
     x64: bool = True
@@ -180,8 +187,16 @@ def _check_range(cfg: Config) -> None:
     if r.devices > 1 and k.num_trajectories % r.devices:
         raise ConfigError(f"kdpp.num_trajectories = {k.num_trajectories} must be a multiple of "
                           f"run.devices = {r.devices} (trajectories are split over the devices)")
-    need(r.precision in ("highest", "high", "default"), "run.precision",
-         "must be 'highest', 'high' or 'default'")
+    need(r.precision in MATMUL_PRECISIONS, "run.precision",
+         "must be one of " + ", ".join(map(repr, MATMUL_PRECISIONS)))
+    need(r.triangular_solve in TRIANGULAR_SOLVES, "run.triangular_solve",
+         "must be one of " + ", ".join(map(repr, TRIANGULAR_SOLVES)))
+    if r.triangular_solve != "xla" and a.name != "kdpp":
+        raise ConfigError(f"run.triangular_solve = {r.triangular_solve!r} applies to KDPP only "
+                          f"(algo.name = {a.name!r})")
+    if r.precision in FLOAT32_ALGORITHMS and r.x64:
+        raise ConfigError(f"run.precision = {r.precision!r} is a float32 algorithm; set "
+                          f"run.x64 = false to use it (float64 runs use 'highest')")
     if a.name not in ALGORITHMS:
         raise ConfigError(f"algo.name must be one of {', '.join(map(repr, ALGORITHMS))}, got "
                           f"{a.name!r}{_suggest(a.name, ALGORITHMS)}")

@@ -33,6 +33,7 @@ import numpy as np
 from jax.scipy.linalg import solve_triangular
 
 from kdpp_jax.kernels import HIGHEST, KernelParams, product_gram
+from kdpp_jax.linalg import lower_solve
 
 
 class Dictionary(NamedTuple):
@@ -74,13 +75,14 @@ def dictionary_kernel(d: Dictionary, s, a, params: KernelParams, precision=HIGHE
     return jnp.where(d.mask[None, :], k, 0.0)
 
 
-def ald_novelty(d: Dictionary, s, a, params: KernelParams, precision=HIGHEST) -> jax.Array:
+def ald_novelty(d: Dictionary, s, a, params: KernelParams, precision=HIGHEST,
+                solve: str = "xla") -> jax.Array:
     """ALD novelty delta of Eq. 19 for a batch against the current dictionary, ``(B,)``.
 
     An empty dictionary gives k(x, x) = 1 for every point.
     """
     k = dictionary_kernel(d, s, a, params, precision)  # (B, C)
-    proj = solve_triangular(d.chol, k.T, lower=True)  # (C, B) = L^-1 k_M
+    proj = lower_solve(d.chol, k.T, precision, solve)  # (C, B) = L^-1 k_M
     return 1.0 - jnp.sum(proj * proj, axis=0)
 
 
@@ -224,6 +226,7 @@ def grow_dictionary(
     precision=HIGHEST,
     block: int = GROWTH_BLOCK,
     inner: str | None = None,
+    solve: str = "xla",
 ) -> tuple[Dictionary, GrowthInfo]:
     """Algorithm 1 lines 7-15: offers samples to the dictionary in order.
 
@@ -257,6 +260,7 @@ def grow_dictionary(
         XLA form, :func:`pallas_agrees`; probed once) or
         ``"xla"`` (elsewhere) for the in-block pass; ``"interpret"`` runs the Pallas kernel in
         the interpreter (tests).
+      solve: the form of the triangular solve against the factor (:mod:`kdpp_jax.linalg`).
     Returns:
       The grown dictionary and a :class:`GrowthInfo`.
     """
@@ -270,7 +274,7 @@ def grow_dictionary(
     b, c = s.shape[0], d.capacity
     count0 = d.count
     k0 = dictionary_kernel(d, s, a, params, precision)  # (B, C)
-    p0 = solve_triangular(d.chol, k0.T, lower=True)  # (C, B), zero rows past count0
+    p0 = lower_solve(d.chol, k0.T, precision, solve)  # (C, B), zero rows past count0
     novelty0 = 1.0 - jnp.sum(p0 * p0, axis=0)
     survive = valid & ((novelty0 > tol) | (count0 == 0))
     # survivors first, in order; padded to whole blocks with candidates that are never offered

@@ -31,6 +31,7 @@ from jax.scipy.linalg import solve_triangular
 
 from kdpp_jax.dictionary import Dictionary
 from kdpp_jax.kernels import HIGHEST, KernelParams, action_gram, state_gram
+from kdpp_jax.linalg import lower_solve
 from kdpp_jax.regression import whitened_gram
 from kdpp_jax.samples import SampleStore
 
@@ -72,14 +73,14 @@ def fold_chunks(store: SampleStore, chunk_size: int, fn, init):
 
 
 def stored_gram(d: Dictionary, store: SampleStore, action_codes, params: KernelParams,
-                chunk_size: int, precision=HIGHEST) -> jax.Array:
+                chunk_size: int, precision=HIGHEST, solve: str = "xla") -> jax.Array:
     """``P P^T`` over every stored sample, recomputed from scratch (streamed over chunks)."""
     ka = masked_action_gram(d, action_codes, params, precision)
 
     def fn(gram, i):
         obs, act, _, _, valid = store_chunk(store, i, chunk_size)
         knm = sample_kernel(d, ka, obs, act, valid, params, precision)
-        return gram + whitened_gram(d.chol, knm, precision)
+        return gram + whitened_gram(d.chol, knm, precision, solve)
 
     return fold_chunks(store, chunk_size, fn, jnp.zeros((d.capacity, d.capacity), d.chol.dtype))
 
@@ -100,13 +101,15 @@ def new_point_rows(d: Dictionary, start, block: int):
 
 
 def gram_extension_terms(d: Dictionary, start, store: SampleStore, action_codes,
-                         params: KernelParams, chunk_size: int, block: int, precision=HIGHEST):
+                         params: KernelParams, chunk_size: int, block: int, precision=HIGHEST,
+                         solve: str = "xla"):
     """The sums over stored samples that a block of new points needs: ``K_MN Z^T`` (C, block)
     over the points before ``start`` and ``Z Z^T`` (block, block), where ``Z = D^-1 X`` are the
     new points' rows of P (module docstring). Sums over samples, so a sharded store adds them
     over devices."""
     idx, valid, b, dd = new_point_rows(d, start, block)
-    v = solve_triangular(d.chol, b.T, lower=True, trans=1)  # (C, block) = L^-T B^T, 0 from start
+    # (C, block) = L^-T B^T, 0 from start
+    v = lower_solve(d.chol, b.T, precision, solve, transpose=True)
     ka = masked_action_gram(d, action_codes, params, precision)
     old = jnp.arange(d.capacity) < start
 
@@ -128,12 +131,13 @@ def gram_extension_terms(d: Dictionary, start, store: SampleStore, action_codes,
     return fold_chunks(store, chunk_size, fn, init)
 
 
-def gram_with_new_points(gram, d: Dictionary, start, kz, zz, block: int):
+def gram_with_new_points(gram, d: Dictionary, start, kz, zz, block: int, precision=HIGHEST,
+                         solve: str = "xla"):
     """G with the rows and columns of the points ``start .. start + block`` filled in, from the
     sums of :func:`gram_extension_terms` (rows of points past ``d.count`` stay zero)."""
     idx = start + jnp.arange(block, dtype=jnp.int32)
     old = jnp.arange(d.capacity) < start
-    cross = jnp.where(old[:, None], solve_triangular(d.chol, kz, lower=True), 0.0)  # P_old Z^T
+    cross = jnp.where(old[:, None], lower_solve(d.chol, kz, precision, solve), 0.0)  # P_old Z^T
     rows = cross.T.at[:, idx].set(0.5 * (zz + zz.T), mode="drop")  # (block, C)
     gram = gram.at[idx].set(rows, mode="drop")
     return gram.at[:, idx].set(rows.T, mode="drop")
@@ -141,15 +145,15 @@ def gram_with_new_points(gram, d: Dictionary, start, kz, zz, block: int):
 
 def extend_gram(gram, d: Dictionary, start, store: SampleStore, action_codes,
                 params: KernelParams, chunk_size: int, precision=HIGHEST, block: int = GRAM_BLOCK,
-                sum_fn=lambda x: x):
+                sum_fn=lambda x: x, solve: str = "xla"):
     """G over ``store`` for the dictionary ``d``, from G for its first ``start`` points: the new
     points are taken ``block`` at a time. ``sum_fn`` adds the per-sample sums over devices."""
 
     def body(carry):
         at, g = carry
         y, xx = sum_fn(gram_extension_terms(d, at, store, action_codes, params, chunk_size, block,
-                                            precision))
-        return at + block, gram_with_new_points(g, d, at, y, xx, block)
+                                            precision, solve))
+        return at + block, gram_with_new_points(g, d, at, y, xx, block, precision, solve)
 
     start = jnp.asarray(start, jnp.int32)
     _, gram = jax.lax.while_loop(lambda c: c[0] < d.count, body, (start, gram))

@@ -38,6 +38,7 @@ from kdpp_jax.gram import (
     stored_gram,
 )
 from kdpp_jax.kernels import HIGHEST, KernelParams, state_gram
+from kdpp_jax.linalg import uses_blocked
 from kdpp_jax.platform import batched_lapack_can_deadlock
 from kdpp_jax.preferences import action_weights, preferences_from_weights
 from kdpp_jax.regression import (
@@ -189,13 +190,14 @@ def dpp_normal_equations(
     eta,
     chunk_size: int,
     precision=HIGHEST,
+    solve: str = "xla",
 ):
     """Lines 16-19 and the whitened normal equations of line 20 from scratch, streamed over the
     chunks that hold samples: each chunk's ``P = L^-1 K_MN`` gives both ``P P^T`` and ``P y``, so
     the two are rounded consistently (the float32 path, and the reference of the float64 one).
     Returns the equations, whether every target was finite and ``y . y``."""
     def add(eqs, y, knm):
-        return add_normal_equations(eqs, normal_equations(d.chol, knm, y, precision))
+        return add_normal_equations(eqs, normal_equations(d.chol, knm, y, precision, solve))
 
     return _fold_targets(d, alpha, store, action_codes, params, gamma, eta, chunk_size, precision,
                          add, zero_normal_equations(d.capacity, alpha.dtype))
@@ -222,10 +224,13 @@ class Learner:
     """
 
     def __init__(self, env: Any, config: LearnerConfig, precision=HIGHEST, dtype=jnp.float32,
-                 mesh=None):
+                 mesh=None, solve: str = "xla"):
         self.env = env
         self.config = config
         self.precision = precision
+        uses_blocked(precision, solve)  # checks the name
+        #: the form of the wide triangular solves against the factor (:mod:`kdpp_jax.linalg`)
+        self.solve = solve
         self.dtype = jnp.dtype(dtype)
         self.action_codes = jnp.asarray(env.action_codes, self.dtype)
         self.state_dim = int(env.observation_size)
@@ -324,7 +329,7 @@ class Learner:
         """:func:`dpp_normal_equations` over this device's block, summed over the mesh."""
         eqs, finite, sq = dpp_normal_equations(
             d, alpha, self._local_store(store), self.action_codes, params, gamma, eta,
-            self.config.chunk_size, self.precision)
+            self.config.chunk_size, self.precision, self.solve)
         eqs, bad, sq = self._sum((eqs, (~finite).astype(sq.dtype), sq))
         return eqs, bad == 0, sq
 
@@ -337,9 +342,10 @@ class Learner:
         ka = masked_action_gram(d0, self.action_codes, params, self.precision)
         ok = jnp.broadcast_to(stored, local.action.shape)
         knm = sample_kernel(d0, ka, local.obs, local.action, ok, params, self.precision)
-        gram = gram + self._sum(whitened_gram(d0.chol, knm, self.precision))
+        gram = gram + self._sum(whitened_gram(d0.chol, knm, self.precision, self.solve))
         return extend_gram(gram, d1, d0.count, self._local_store(store), self.action_codes, params,
-                           self.config.chunk_size, self.precision, sum_fn=self._sum)
+                           self.config.chunk_size, self.precision, sum_fn=self._sum,
+                           solve=self.solve)
 
     def regression(self, state: LearnerState, d: Dictionary, samples: SampleStore,
                    local: Transitions, stored):
@@ -452,7 +458,7 @@ class Learner:
         # Lines 7-15: grow the dictionary in sample order.
         d, growth = grow_dictionary(
             d, flat.obs, self.action_codes[flat.action], jnp.ones(flat.action.shape, bool),
-            params, h.tol, h.jitter, prec,
+            params, h.tol, h.jitter, prec, solve=self.solve,
         )
         samples, dropped = self.store_samples(state.samples, local)
 
@@ -526,5 +532,5 @@ def data_mesh(devices: int | None = None):
 
 
 def make_learner(env: Any, config: LearnerConfig, precision=HIGHEST, dtype=jnp.float32,
-                 mesh=None) -> Learner:
-    return Learner(env, config, precision, dtype, mesh)
+                 mesh=None, solve: str = "xla") -> Learner:
+    return Learner(env, config, precision, dtype, mesh, solve)

@@ -29,6 +29,7 @@ import jax.numpy as jnp
 from jax.scipy.linalg import cho_solve, solve_triangular
 
 from kdpp_jax.kernels import HIGHEST
+from kdpp_jax.linalg import lower_solve
 
 
 class NormalEquations(NamedTuple):
@@ -45,17 +46,24 @@ def zero_normal_equations(capacity: int, dtype=jnp.float32) -> NormalEquations:
     return NormalEquations(jnp.zeros((capacity, capacity), dtype), jnp.zeros((capacity,), dtype))
 
 
-def normal_equations(chol, knm, y, precision=HIGHEST) -> NormalEquations:
+def whiten(chol, knm, precision=HIGHEST, solve: str = "xla") -> jax.Array:
+    """``P = L^-1 K_MN`` ``(C, n)`` from ``knm (n, C)`` (:func:`kdpp_jax.linalg.lower_solve`)."""
+    return lower_solve(chol, knm.T, precision, solve)
+
+
+def normal_equations(chol, knm, y, precision=HIGHEST, solve: str = "xla") -> NormalEquations:
     """Whitened normal equations of one chunk of samples.
 
     Args:
       chol: ``(C, C)`` lower Cholesky factor of the dictionary's K_MM (identity on padding).
       knm: ``(n, C)`` kernel between samples and dictionary, zero in padded rows and columns.
       y: ``(n,)`` targets, zero in padded rows.
+      precision, solve: the matmul precision and the triangular solve's form
+        (:mod:`kdpp_jax.linalg`).
     Returns:
       ``P P^T`` and ``P y`` with ``P = L^-1 K_MN``.
     """
-    p = solve_triangular(chol, knm.T, lower=True)  # (C, n)
+    p = whiten(chol, knm, precision, solve)  # (C, n)
     return NormalEquations(jnp.matmul(p, p.T, precision=precision), jnp.matmul(p, y, precision=precision))
 
 
@@ -92,9 +100,9 @@ def cholesky_with_jitter(matrix, max_tries: int = 8):
     return chol, SolveInfo(jitter, ok)
 
 
-def whitened_gram(chol, knm, precision=HIGHEST) -> jax.Array:
+def whitened_gram(chol, knm, precision=HIGHEST, solve: str = "xla") -> jax.Array:
     """``P P^T`` of one chunk of samples, ``P = L^-1 K_MN`` (:func:`normal_equations` without y)."""
-    p = solve_triangular(chol, knm.T, lower=True)  # (C, n)
+    p = whiten(chol, knm, precision, solve)  # (C, n)
     return jnp.matmul(p, p.T, precision=precision)
 
 

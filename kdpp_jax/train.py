@@ -45,9 +45,6 @@ import numpy as np
 
 from kdpp_jax.config import Config, ConfigError, config_from_dict, load_config, parse_override
 
-PRECISIONS = {"highest": "HIGHEST", "high": "HIGH", "default": "DEFAULT"}
-
-
 def build_env(cfg: Config):
     """Constructs the configured environment; constructor errors become :class:`ConfigError`."""
     module = importlib.import_module(cfg.env["module"])
@@ -194,13 +191,20 @@ def build_learner(cfg: Config):
 
     if cfg.run.x64:
         jax.config.update("jax_enable_x64", True)
+    from kdpp_jax.kernels import FLOAT32_ALGORITHMS, matmul_precision, precision_runs_here
     from kdpp_jax.learner import make_learner
 
-    precision = getattr(jax.lax.Precision, PRECISIONS[cfg.run.precision])
     dtype = jnp.float64 if cfg.run.x64 else jnp.float32
+    precision = matmul_precision(cfg.run.precision, dtype)
+    if cfg.run.precision in FLOAT32_ALGORITHMS:
+        reason = precision_runs_here(precision, dtype)
+        if reason is not None:
+            raise ConfigError(f"run.precision = {cfg.run.precision!r} does not run on this "
+                              f"{jax.default_backend()} ({reason})")
     name = cfg.algo.name
     if name == "kdpp":
-        return make_learner(build_env(cfg), cfg.kdpp, precision, dtype, mesh=build_mesh(cfg))
+        return make_learner(build_env(cfg), cfg.kdpp, precision, dtype, mesh=build_mesh(cfg),
+                            solve=cfg.run.triangular_solve)
     from kdpp_jax.baselines import make_baseline
 
     if build_mesh(cfg) is not None:

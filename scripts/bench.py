@@ -54,6 +54,20 @@ QUICK_SIZES = [("hand-small", 500, 625, 360, 24, 12), ("scale-small", 4_000, 41,
 PRECISIONS = ("highest", "high", "default")
 
 
+def bench_precisions() -> tuple[str, ...]:
+    """:data:`PRECISIONS`, and on a GPU the float32 dot algorithms that compile there
+    (``kdpp_jax.kernels.FLOAT32_ALGORITHMS``: split bfloat16 / TF32 products on the tensor
+    cores; off a GPU they would run as ``highest``, so they are not benchmarked there)."""
+    import jax
+
+    from kdpp_jax.kernels import FLOAT32_ALGORITHMS, MATMUL_PRECISIONS, precision_runs_here
+
+    if jax.default_backend() != "gpu":
+        return PRECISIONS
+    return PRECISIONS + tuple(a for a in FLOAT32_ALGORITHMS
+                              if precision_runs_here(MATMUL_PRECISIONS[a]) is None)
+
+
 def timeit(f, *args, repeats: int = 5, budget_s: float = 20.0):
     """(median seconds, first-call seconds) of ``f(*args)``; repeats shrink to fit ``budget_s``."""
     import jax
@@ -77,9 +91,9 @@ def rel_err(x, ref) -> float:
 
 
 def precision_of(name):
-    import jax
+    from kdpp_jax.kernels import MATMUL_PRECISIONS
 
-    return getattr(jax.lax.Precision, name.upper())
+    return MATMUL_PRECISIONS[name]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -92,7 +106,7 @@ def measure_ceilings(quick: bool) -> dict:
     n = 1024 if quick else 8192
     out = {}
     key = jax.random.PRNGKey(0)
-    for dtype, prec in [("float32", p) for p in PRECISIONS] + [("float64", "highest")]:
+    for dtype, prec in [("float32", p) for p in bench_precisions()] + [("float64", "highest")]:
         a = jax.random.normal(key, (n, n), dtype)
         f = jax.jit(lambda x, y, p=precision_of(prec): jnp.matmul(x, y, precision=p))
         t, _ = timeit(f, a, a, repeats=5)
@@ -167,7 +181,7 @@ def bench_preferences(sizes, ceilings, quick: bool) -> list[dict]:
         mm_flops = 2.0 * n * m * ds + 2.0 * n * m * a
         nbytes = 4.0 * (n * ds + m * (ds + da) + a * m + n * a)
         big = mm_flops > 2e14
-        variants = [("factored", "float32", p) for p in PRECISIONS
+        variants = [("factored", "float32", p) for p in bench_precisions()
                     if not (big and p == "highest")]
         if n * m <= 5e7:
             variants.append(("factored", "float64", "highest"))
@@ -284,8 +298,10 @@ def build_update_inputs(dtype, quick: bool):
     return dict(out, **update_learner(out, dtype))
 
 
-def update_learner(x, dtype):
-    """The learner and its state for ``build_update_inputs``'s data cast to ``dtype``."""
+def update_learner(x, dtype, precision="highest", solve="xla"):
+    """The learner (matmuls at ``precision``, a name of ``kdpp_jax.kernels.MATMUL_PRECISIONS``;
+    triangular solves in the form ``solve``, ``kdpp_jax.linalg``) and its state for
+    ``build_update_inputs``'s data cast to ``dtype``."""
     import types
 
     import jax
@@ -299,7 +315,7 @@ def update_learner(x, dtype):
 
     codes = cast(x["codes"])
     env = types.SimpleNamespace(action_codes=codes, observation_size=x["d"].states.shape[1])
-    learner = make_learner(env, x["config"], dtype=dtype)
+    learner = make_learner(env, x["config"], precision_of(precision), dtype=dtype, solve=solve)
     state = learner.init()._replace(dictionary=cast(x["d"]), samples=cast(x["store"]),
                                     gram=cast(x["gram"]))
     return dict(learner=learner, state=state, new=cast(x["new"]))
@@ -307,7 +323,10 @@ def update_learner(x, dtype):
 
 def bench_update(quick: bool) -> list[dict]:
     """One learning update as the learner does it (``Learner.regression`` after growth), in its
-    parts. Float64 keeps ``P P^T`` and updates it; float32 recomputes the normal equations."""
+    parts. Float64 keeps ``P P^T`` and updates it; float32 recomputes the normal equations. Both
+    run with one triangular solve per wide solve and with the blocked form (``kdpp_jax.linalg``);
+    float32 also, on a GPU, at each float32 dot algorithm that compiles there (blocked, as the
+    learner runs those)."""
     import jax
     import jax.numpy as jnp
     from jax.scipy.linalg import solve_triangular
@@ -328,9 +347,15 @@ def bench_update(quick: bool) -> list[dict]:
         x["state"].dictionary, x["state"].alpha, x["state"].samples, x["codes"], x["params"],
         h.gamma, h.eta, x["chunk"])
     alpha64, _ = solve_dual_weights(x["state"].dictionary.chol, eqs, sigma)
-    for dtype in (jnp.float64, jnp.float32):
-        name = jnp.dtype(dtype).name
-        x = dict(inputs64, **update_learner(inputs64, dtype))
+    from kdpp_jax.kernels import FLOAT32_ALGORITHMS
+
+    variants = [(dt, "highest", sv) for dt in (jnp.float64, jnp.float32)
+                for sv in ("xla", "blocked")] + [
+        (jnp.float32, p, "blocked") for p in bench_precisions() if p in FLOAT32_ALGORITHMS]
+    for dtype, prec, tri in variants:
+        name = jnp.dtype(dtype).name + ("" if prec == "highest" else f" {prec}") + (
+            " blocked" if tri == "blocked" and prec == "highest" else "")
+        x = dict(inputs64, **update_learner(inputs64, dtype, prec, tri))
         learner, new = x["learner"], x["new"]
         state = x["state"]._replace(alpha=alpha64.astype(dtype))
         h, params = state.hyper, x["params"]
@@ -338,7 +363,8 @@ def bench_update(quick: bool) -> list[dict]:
 
         def growth(d, new, inner=None):
             return grow_dictionary(d, new.obs, codes[new.action], jnp.ones(new.action.shape, bool),
-                                   params, h.tol, h.jitter, inner=inner)
+                                   params, h.tol, h.jitter, precision=learner.precision,
+                                   inner=inner, solve=learner.solve)
 
         def update(state, new):
             d, info = growth(state.dictionary, new)
@@ -353,7 +379,7 @@ def bench_update(quick: bool) -> list[dict]:
         if jax.default_backend() == "gpu":  # both in-block forms side by side
             from kdpp_jax.dictionary import pallas_agrees
 
-            for inner in ("xla", "pallas") if pallas_agrees(name) else ("xla",):
+            for inner in ("xla", "pallas") if pallas_agrees(jnp.dtype(dtype).name) else ("xla",):
                 parts[f"  growth, {inner} in-block pass"] = (
                     jax.jit(functools.partial(growth, inner=inner)), (state.dictionary, new))
 
@@ -393,9 +419,11 @@ def bench_update(quick: bool) -> list[dict]:
         parts["whole update"] = (update_jit, (state, new))
         for part, (f, args) in parts.items():
             t, first = timeit(f, *args, repeats=10, budget_s=20.0)
-            rows.append(dict(bench="update", dtype=name, part=part, seconds=t,
-                             first_call_s=first, **x["sizes"]))
-            print(f"  update {name} {part:40s} {t * 1e3:9.2f} ms", file=sys.stderr, flush=True)
+            rows.append(dict(bench="update", dtype=jnp.dtype(dtype).name, precision=prec,
+                             solve=tri, part=part, seconds=t, first_call_s=first,
+                             **x["sizes"]))
+            print(f"  update {name:16s} {part:40s} {t * 1e3:9.2f} ms", file=sys.stderr,
+                  flush=True)
         new_alpha, gram, count, added = update_jit(state, new)
         results[name] = dict(alpha=np.asarray(new_alpha, np.float64), count=int(count),
                              added=int(added), gram=np.asarray(gram, np.float64),
@@ -423,6 +451,13 @@ def bench_update(quick: bool) -> list[dict]:
         gram_float32_vs_float64=rel_err(r32["gram"], r64["gram"]),
         **x["sizes"],
     )
+    for name, r in results.items():  # blocked solves, and the float32 dot algorithms (GPU)
+        if " " in name:
+            key = name.replace(" ", "_")
+            errs[f"dictionary_added_{key}"] = r["added"]
+            errs[f"fitted_values_{key}_vs_float64"] = (
+                rel_err(knm @ np.where(mask, r["alpha"], 0), fit64)
+                if r["count"] == r64["count"] else None)
     # the float64 update's alpha against an independent float64 reference: the same
     # subset-of-regressors problem, min |K_NM alpha - y|^2 + sigma^2 alpha^T K_MM alpha, solved
     # by numpy's dense solves with P = L^-1 K_MN from scratch on the host
@@ -438,6 +473,83 @@ def bench_update(quick: bool) -> list[dict]:
     errs["fitted_values_float64_vs_reference"] = rel_err(knm[:, :m] @ r64["alpha"][:m], fit_ref)
     rows.append(errs)
     print(f"  update errors {json.dumps(errs)}", file=sys.stderr, flush=True)
+    return rows
+
+
+# ---------------------------------------------------------------------------------------------
+# the dense linear algebra of an update, one operation at a time, one seed and ten
+
+# (name, capacity C, columns n, batch): at hand size a chunk of the float32 recomputation, the
+# growth's candidates and a block of new points (the float64 update's narrow solves, 1.4 TFLOP/s
+# on an H100 as one triangular solve); an arm iteration's new samples for one seed and for ten
+# seeds vmapped (as ``kdpp-train --seeds 10`` runs them)
+LINALG_SIZES = [("hand chunk", 4096, 2048, 1), ("hand growth", 4096, 500, 1),
+                ("hand new points", 4096, 128, 1), ("arm, 1 seed", 2048, 1000, 1),
+                ("arm, 10 seeds", 2048, 1000, 10)]
+QUICK_LINALG_SIZES = [("small", 256, 128, 1), ("small, 3 seeds", 256, 128, 3)]
+
+
+def linalg_problem(c, n, batch, seed=0):
+    """An ill-conditioned SPD system like K_MM's (a Gaussian Gram of points along a random walk,
+    jitter 1e-6), its float64 Cholesky factor, and a right-hand side like K_MN's, stacked
+    ``batch`` times (different per batch element)."""
+    rng = np.random.default_rng(seed)
+    chols, rhs = [], []
+    for _ in range(batch):
+        x = np.cumsum(0.15 * rng.normal(size=(c, 8)), axis=0) / 3
+        sq = np.sum(x * x, 1)
+        k = np.exp(-0.5 * np.maximum(sq[:, None] + sq[None] - 2 * x @ x.T, 0) / 2.0)
+        chols.append(np.linalg.cholesky(k + 1e-6 * np.eye(c)))
+        y = x[rng.integers(0, c, n)] + 0.1 * rng.normal(size=(n, 8))
+        sy = np.sum(y * y, 1)
+        rhs.append(np.exp(-0.5 * np.maximum(sy[:, None] + sq[None] - 2 * y @ x.T, 0) / 2.0).T)
+    return np.stack(chols), np.stack(rhs)
+
+
+def bench_linalg(quick: bool) -> list[dict]:
+    """Triangular solve ``L^-1 K_MN`` (one solve, and :func:`kdpp_jax.linalg.blocked_lower_solve`
+    with matmuls at each precision), the ``P P^T`` product and the Cholesky factorisation, at one
+    seed and at ten vmapped: where the update's time goes, and whether batching over seeds costs
+    more than the batch's FLOPs (batched triangular solves and factorisations)."""
+    import jax
+    import jax.numpy as jnp
+    from jax.scipy.linalg import solve_triangular
+
+    from kdpp_jax.kernels import FLOAT32_ALGORITHMS
+    from kdpp_jax.linalg import SOLVE_BLOCK, blocked_lower_solve
+
+    rows = []
+    variants = [("float64", "highest"), ("float32", "highest")] + [
+        ("float32", p) for p in bench_precisions() if p in FLOAT32_ALGORITHMS]
+    for size, c, n, batch in QUICK_LINALG_SIZES if quick else LINALG_SIZES:
+        chol64, rhs64 = linalg_problem(c, n, batch)
+        p64 = np.stack([np.linalg.solve(chol64[i], rhs64[i]) for i in range(batch)])
+        g64 = np.einsum("bij,bkj->bik", p64, p64)
+        a64 = g64 + 1e-4 * np.eye(c)
+        for dtype, prec in variants:
+            dt = jnp.dtype(dtype)
+            pr = precision_of(prec)
+            chol, rhs, p, a = (jnp.asarray(v, dt) for v in (chol64, rhs64, p64, a64))
+            ops = {f"blocked solve, {k} rows" if k != SOLVE_BLOCK else "blocked solve": (
+                jax.vmap(lambda l, b, k=k: blocked_lower_solve(l, b, pr, block=k)), (chol, rhs),
+                c * c * n, p64) for k in (SOLVE_BLOCK, SOLVE_BLOCK // 2)}
+            ops["P P^T"] = (jax.vmap(lambda x: jnp.matmul(x, x.T, precision=pr)), (p,),
+                            2 * c * c * n, g64)
+            if prec == "highest":  # the ops without a precision argument, once per dtype
+                ops["triangular solve"] = (
+                    jax.vmap(lambda l, b: solve_triangular(l, b, lower=True)), (chol, rhs),
+                    c * c * n, p64)
+                ops["cholesky"] = (jax.vmap(jnp.linalg.cholesky), (a,), c ** 3 / 3, None)
+            for op, (f, args, flops, ref) in ops.items():
+                f = jax.jit(f)
+                t, first = timeit(f, *args, repeats=3 if quick else 10, budget_s=20.0)
+                err = rel_err(f(*args), ref) if ref is not None and dtype == "float32" else None
+                rows.append(dict(bench="linalg", size=size, capacity=c, n=n, batch=batch, op=op,
+                                 dtype=dtype, precision=prec, seconds=t, first_call_s=first,
+                                 flops=float(flops) * batch, tflops=float(flops) * batch / t / 1e12,
+                                 rel_err_vs_float64=err))
+                print(f"  linalg {size:14s} {op:16s} {dtype} {prec:8s} {t * 1e3:9.3f} ms "
+                      f"{rows[-1]['tflops']:7.2f} TFLOP/s err {err}", file=sys.stderr, flush=True)
     return rows
 
 
@@ -672,15 +784,30 @@ def print_tables(device, ceilings, rows):
         s = upd[0]
         print(f"\nlearning update, N = {s['n']} stored samples, M = {s['m']} dictionary points "
               f"(capacity {s['capacity']}), {s['b']} candidates, |A| = {s['actions']}")
-        print("\n| part | float64 (ms) | float32 (ms) |\n|---|---|---|")
+        cols = list(dict.fromkeys((r["dtype"], r["precision"], r["solve"]) for r in upd))
+        print("\n| part | " + " | ".join(
+            d + ("" if p == "highest" else f" {p}") + (" blocked" if v == "blocked" else "")
+            + " (ms)" for d, p, v in cols) + " |")
+        print("|---" * (len(cols) + 1) + "|")
         for part in dict.fromkeys(r["part"] for r in upd):
-            t = {r["dtype"]: r["seconds"] for r in upd if r["part"] == part}
-            print(f"| {part} | {t.get('float64', math.nan) * 1e3:.2f} | "
-                  f"{t.get('float32', math.nan) * 1e3:.2f} |")
+            t = {(r["dtype"], r["precision"], r["solve"]): r["seconds"] for r in upd
+                 if r["part"] == part}
+            print(f"| {part} | " + " | ".join(f"{t.get(c, math.nan) * 1e3:.2f}" for c in cols)
+                  + " |")
     for r in rows:
         if r["bench"] == "update_errors":
             print("\nfloat32 vs float64: " + ", ".join(f"{k} {v}" for k, v in r.items()
                                                       if k != "bench"))
+    lin = [r for r in rows if r["bench"] == "linalg"]
+    if lin:
+        print("\ndense linear algebra of an update (C x C factor, C x n right-hand side, batch "
+              "vmapped)\n\n| size | C | n | batch | operation | dtype | precision | ms | TFLOP/s | "
+              "error vs float64 |\n|---|---|---|---|---|---|---|---|---|---|")
+        for r in lin:
+            err = "-" if r["rel_err_vs_float64"] is None else f"{r['rel_err_vs_float64']:.1e}"
+            print(f"| {r['size']} | {r['capacity']} | {r['n']} | {r['batch']} | {r['op']} | "
+                  f"{r['dtype']} | {r['precision']} | {r['seconds'] * 1e3:.3f} | "
+                  f"{r['tflops']:.2f} | {err} |")
     sc = [r for r in rows if r["bench"] == "scale"]
     if sc:
         s = sc[0]
@@ -733,7 +860,7 @@ def main(argv=None) -> int:
                    help="an override for one e2e config, e.g. hand:kdpp.max_iterations=4")
     args = p.parse_args(argv)
     parts = set(args.parts.split(","))
-    unknown = parts - {"ceilings", "prefs", "update", "scale", "envs", "e2e", "seeds"}
+    unknown = parts - {"ceilings", "prefs", "update", "linalg", "scale", "envs", "e2e", "seeds"}
     if unknown:
         p.error(f"unknown parts {sorted(unknown)}")
 
@@ -755,6 +882,8 @@ def main(argv=None) -> int:
         rows += bench_preferences(sizes, ceilings, args.quick)
     if "update" in parts:
         rows += bench_update(args.quick)
+    if "linalg" in parts:
+        rows += bench_linalg(args.quick)
     if "scale" in parts:
         rows += bench_scale(args.quick)
     if "envs" in parts:

@@ -205,3 +205,20 @@ def test_seeds_bench_runs_every_seed_the_same_iterations(tmp_path):
         assert all(0 < m <= 64 for m in r["dictionary_size"])
     assert rows[0]["cost_vs_first"] == 1.0
     assert rows[1]["cost_vs_first"] == rows[1]["median_iteration_s"] / rows[0]["median_iteration_s"]
+
+
+def test_linalg_bench_rows(x64):
+    """Each operation runs at each size; float32 errors are real and as the conditioning allows:
+    the blocked solve is as accurate as the triangular solve it replaces."""
+    import bench
+
+    rows = bench.bench_linalg(quick=True)
+    ops = {(r["size"], r["op"], r["dtype"]) for r in rows}
+    for size, *_ in bench.QUICK_LINALG_SIZES:
+        for op in ("blocked solve", "P P^T", "triangular solve", "cholesky"):
+            assert {(size, op, "float32"), (size, op, "float64")} <= ops
+    assert all(r["seconds"] > 0 and r["tflops"] > 0 for r in rows)
+    f32 = {(r["size"], r["op"]): r["rel_err_vs_float64"] for r in rows if r["dtype"] == "float32"}
+    for size, *_ in bench.QUICK_LINALG_SIZES:
+        assert 0 < f32[size, "P P^T"] < 1e-5
+        assert 0 < f32[size, "blocked solve"] < 10 * f32[size, "triangular solve"]

@@ -48,7 +48,11 @@ def test_shipped_configs_are_valid(configs):
         ("kdpp.dictionary_capacity=10", "kdpp.dictionary_capacity must be at least the 24 samples"),
         ("kdpp.max_iterations=2.5", "kdpp.max_iterations must be an integer"),
         ("run.x64=1", "run.x64 must be a boolean"),
-        ("run.precision='fast'", "run.precision must be 'highest', 'high' or 'default'"),
+        ("run.precision='fast'", "run.precision must be one of 'highest', 'high', 'default', "
+                                 "'bf16x6', 'bf16x3', 'tf32x3'"),
+        ("run.precision='bf16x6'", "run.precision = 'bf16x6' is a float32 algorithm; set "
+                                   "run.x64 = false"),
+        ("run.triangular_solve='cublas'", "run.triangular_solve must be one of 'xla', 'blocked'"),
         ("env.num_jonts=3", "unknown key env.num_jonts for env 'arm' (did you mean 'num_joints'?)"),
         ("env.name='cartpole'", "env.name: unknown environment 'cartpole'"),
         ("envv.name='arm'", "unknown section [envv]"),
@@ -123,3 +127,25 @@ def test_cli_end_to_end_subprocess(tmp_path):
     np_sum = sum(rows[0]["trace_reward"])
     assert abs(np_sum - rows[0]["test_return"]) < 1e-6 * max(1.0, abs(np_sum))
     assert json.loads((out / "config.json").read_text())["env"]["num_joints"] == 2
+
+
+def test_float32_algorithm_runs_as_highest_on_the_cpu(tmp_path):
+    import jax
+
+    from kdpp_jax.train import build_learner
+
+    if jax.default_backend() != "cpu":
+        pytest.skip("on a GPU the algorithm itself runs")
+    cfg = load_config(write(tmp_path, TINY), ["run.x64=false", "run.precision='bf16x6'"])
+    with pytest.warns(RuntimeWarning, match="'bf16x6' is a GPU tensor-core algorithm"):
+        learner = build_learner(cfg)
+    assert learner.precision is jax.lax.Precision.HIGHEST
+
+
+def test_blocked_solves_are_for_kdpp_only(tmp_path):
+    with pytest.raises(ConfigError, match="run.triangular_solve = 'blocked' applies to KDPP only"):
+        load_config(write(tmp_path, TINY), ["run.triangular_solve='blocked'", "algo.name='klspi'"])
+    cfg = load_config(write(tmp_path, TINY), ["run.triangular_solve='blocked'"])
+    from kdpp_jax.train import build_learner
+
+    assert build_learner(cfg).solve == "blocked"

@@ -3,7 +3,19 @@ import jax.numpy as jnp
 import numpy as np
 from conftest import np_product_gram, np_rbf
 
-from kdpp_jax.kernels import KernelParams, product_gram, product_kernel, rbf_gram, squared_distances
+import pytest
+
+from kdpp_jax.kernels import (
+    HIGHEST,
+    MATMUL_PRECISIONS,
+    KernelParams,
+    matmul_precision,
+    precision_runs_here,
+    product_gram,
+    product_kernel,
+    rbf_gram,
+    squared_distances,
+)
 
 
 def test_rbf_gram_matches_float64_reference(x64, rng, maybe_jit):
@@ -37,7 +49,30 @@ def test_product_gram_is_kernel_on_concatenated_points(x64, rng, maybe_jit):
 
 
 def test_shape_check():
-    import pytest
-
     with pytest.raises(ValueError, match="expected"):
         squared_distances(jnp.zeros((3, 2)), jnp.zeros((3, 4)))
+
+
+def test_matmul_precision_names():
+    assert matmul_precision("highest") is HIGHEST
+    assert matmul_precision("default", jnp.float64) is jax.lax.Precision.DEFAULT
+    preset = jax.lax.DotAlgorithmPreset.BF16_BF16_F32_X6
+    assert matmul_precision("bf16x6", jnp.float32, backend="gpu") is preset
+    with pytest.raises(ValueError, match="unknown matmul precision 'fast'; one of 'highest'"):
+        matmul_precision("fast")
+    with pytest.raises(ValueError, match="'tf32x3' is a float32 algorithm; float64 matmuls"):
+        matmul_precision("tf32x3", jnp.float64, backend="gpu")
+
+
+@pytest.mark.parametrize("name", ["bf16x6", "bf16x3", "tf32x3"])
+def test_float32_algorithms_resolve_to_highest_off_gpu(name):
+    with pytest.warns(RuntimeWarning, match=f"{name!r} is a GPU tensor-core algorithm; on the cpu"):
+        assert matmul_precision(name, jnp.float32, backend="cpu") is HIGHEST
+
+
+def test_precision_probe_reports_what_does_not_compile():
+    assert precision_runs_here(HIGHEST) is None
+    if jax.default_backend() != "cpu":
+        pytest.skip("the failing case is the CPU's")
+    # XLA's CPU backend has no TF32 dot; the probe returns its reason instead of raising
+    assert "not supported" in precision_runs_here(MATMUL_PRECISIONS["tf32x3"])

@@ -95,3 +95,4 @@ def test_fit_residual_from_normal_equations(x64, rng):
     alpha, _ = solve_dual_weights(d.chol, eqs, 0.1)
     want = np.linalg.norm(knm @ np.asarray(alpha) - y) / np.linalg.norm(y)
     np.testing.assert_allclose(relative_fit_residual(d.chol, eqs, alpha, y @ y), want, rtol=1e-6)
+

@@ -1,0 +1,86 @@
+"""Triangular solves against the dictionary's Cholesky factor, in one of two forms.
+
+Every ``L^-1 B`` and ``L^-T B`` of the learner with a wide ``B`` (the candidates of a growth pass,
+a chunk of stored samples, a block of new points) goes through :func:`lower_solve`:
+
+* ``"xla"``: one triangular solve (LAPACK on the CPU, cuBLAS on a GPU);
+* ``"blocked"``: blocked substitution, block i of the result ``L_ii^-1 (B_i - L_i,<i X_<i)``
+  (forward) or ``L_ii^-T (B_i - L_>i,i^T X_>i)`` (backward, for ``L^T``). All but
+  ``C x block x n`` of the ``C^2 n`` FLOPs are matmuls; only the ``block x block`` diagonal
+  solves are triangular solves. The arithmetic is that of any blocked triangular solve (no
+  inverse is formed), so the two forms agree to rounding (tested).
+
+Why a second form: on an H100 the float64 update's narrow triangular solves ran at 1.4 TFLOP/s
+(``docs/performance.md``, "One learning update"), against 55 for float64 matmuls, and a triangular
+solve has no precision argument, so a float32 dot algorithm (``kdpp_jax.kernels``) cannot put it
+on the tensor cores. The blocked form moves the bulk into matmuls at the run's precision. It is
+chosen by ``run.triangular_solve`` and always with a float32 dot algorithm; ``"xla"`` stays the
+default until the GPU figures say otherwise. The Python loop over the ``C / block`` steps is
+unrolled (static slices), so it is built for a fixed capacity.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax.scipy.linalg import solve_triangular
+
+from kdpp_jax.kernels import HIGHEST
+
+#: the forms :func:`lower_solve` takes (``run.triangular_solve``)
+TRIANGULAR_SOLVES = ("xla", "blocked")
+#: rows of L per step of the blocked form
+SOLVE_BLOCK = 256
+
+
+def _blocks(c: int, block: int | None):
+    block = SOLVE_BLOCK if block is None else block
+    return [(s, min(s + block, c)) for s in range(0, c, block)]
+
+
+def blocked_lower_solve(chol, rhs, precision=HIGHEST, block: int | None = None) -> jax.Array:
+    """``L^-1 B`` for lower-triangular ``L (C, C)`` and ``B (C, n)``, by blocked forward
+    substitution with the off-diagonal products as matmuls at ``precision``."""
+    parts = []
+    for start, stop in _blocks(chol.shape[0], block):
+        b = rhs[start:stop]
+        if parts:
+            b = b - jnp.matmul(chol[start:stop, :start], jnp.concatenate(parts, axis=0),
+                               precision=precision)
+        parts.append(solve_triangular(chol[start:stop, start:stop], b, lower=True))
+    return jnp.concatenate(parts, axis=0)
+
+
+def blocked_lower_transposed_solve(chol, rhs, precision=HIGHEST,
+                                   block: int | None = None) -> jax.Array:
+    """``L^-T B`` for lower-triangular ``L (C, C)`` and ``B (C, n)``, by blocked backward
+    substitution with the off-diagonal products as matmuls at ``precision``."""
+    c = chol.shape[0]
+    parts = []  # the solved blocks, last first
+    for start, stop in reversed(_blocks(c, block)):
+        b = rhs[start:stop]
+        if parts:
+            below = jnp.concatenate(parts[::-1], axis=0)  # rows stop .. C of the result
+            b = b - jnp.matmul(chol[stop:, start:stop].T, below, precision=precision)
+        parts.append(solve_triangular(chol[start:stop, start:stop], b, lower=True, trans=1))
+    return jnp.concatenate(parts[::-1], axis=0)
+
+
+def uses_blocked(precision, method: str) -> bool:
+    """Whether :func:`lower_solve` takes the blocked form for this precision and method."""
+    if method not in TRIANGULAR_SOLVES:
+        raise ValueError(f"triangular solve must be one of {TRIANGULAR_SOLVES}, got {method!r}")
+    return method == "blocked" or isinstance(precision, jax.lax.DotAlgorithmPreset)
+
+
+def lower_solve(chol, rhs, precision=HIGHEST, method: str = "xla",
+                transpose: bool = False) -> jax.Array:
+    """``L^-1 B`` (or ``L^-T B`` with ``transpose``) for the dictionary's lower factor ``L`` and
+    ``B (C, n)`` (or ``(C,)``): the form ``method`` names, the blocked one with a float32 dot
+    algorithm as ``precision`` (module docstring)."""
+    if not uses_blocked(precision, method):
+        return solve_triangular(chol, rhs, lower=True, trans=1 if transpose else 0)
+    solve = blocked_lower_transposed_solve if transpose else blocked_lower_solve
+    if rhs.ndim == 1:
+        return solve(chol, rhs[:, None], precision)[:, 0]
+    return solve(chol, rhs, precision)

@@ -1,0 +1,104 @@
+"""The two forms of the triangular solves against the dictionary factor (kdpp_jax.linalg)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.scipy.linalg import solve_triangular
+
+from kdpp_jax import linalg
+from kdpp_jax.kernels import HIGHEST
+from kdpp_jax.linalg import (
+    blocked_lower_solve,
+    blocked_lower_transposed_solve,
+    lower_solve,
+    uses_blocked,
+)
+
+
+def diagonal_solves(monkeypatch, f) -> int:
+    """How many triangular solves ``f()`` calls (the blocked form: one per diagonal block)."""
+    calls = []
+
+    def counting(*args, **kwargs):
+        calls.append(args[0].shape)
+        return solve_triangular(*args, **kwargs)
+
+    with monkeypatch.context() as m:
+        m.setattr(linalg, "solve_triangular", counting)
+        f()
+    return len(calls)
+
+
+def factor(rng, c):
+    a = rng.normal(size=(c, c))
+    return np.linalg.cholesky(a @ a.T / c + np.eye(c))
+
+
+@pytest.mark.parametrize("block", [16, 70, 128])  # a short last block, one block, one too big
+def test_blocked_solves_match_float64_reference(x64, rng, block):
+    chol, rhs = factor(rng, 70), rng.normal(size=(70, 9))
+    got = blocked_lower_solve(jnp.asarray(chol), jnp.asarray(rhs), HIGHEST, block=block)
+    np.testing.assert_allclose(got, np.linalg.solve(chol, rhs), rtol=1e-11, atol=1e-12)
+    got = blocked_lower_transposed_solve(jnp.asarray(chol), jnp.asarray(rhs), HIGHEST, block=block)
+    np.testing.assert_allclose(got, np.linalg.solve(chol.T, rhs), rtol=1e-11, atol=1e-12)
+
+
+def test_lower_solve_forms_agree(x64, rng, monkeypatch):
+    monkeypatch.setattr(linalg, "SOLVE_BLOCK", 8)
+    chol, rhs = jnp.asarray(factor(rng, 30)), jnp.asarray(rng.normal(size=(30, 4)))
+    for transpose in (False, True):
+        ref = lower_solve(chol, rhs, transpose=transpose)
+        for b in (rhs, rhs[:, 0]):  # a matrix and a vector right-hand side
+            f = jax.jit(lambda c, r, t=transpose: lower_solve(c, r, HIGHEST, "blocked", t))
+            got = f(chol, b)
+            np.testing.assert_allclose(got, ref if b.ndim == 2 else ref[:, 0], rtol=1e-11)
+    assert diagonal_solves(monkeypatch, lambda: lower_solve(chol, rhs, HIGHEST, "blocked")) == 4
+
+
+def test_float32_algorithm_selects_the_blocked_form(rng):
+    """A dot algorithm as precision takes the blocked form (its matrix products compile on the
+    CPU too); the result is float32-accurate against float64."""
+    preset = jax.lax.DotAlgorithmPreset.BF16_BF16_F32_X6
+    assert uses_blocked(preset, "xla") and uses_blocked(HIGHEST, "blocked")
+    assert not uses_blocked(HIGHEST, "xla")
+    chol, rhs = factor(rng, 300), rng.normal(size=(300, 40))
+    c32, r32 = jnp.asarray(chol, jnp.float32), jnp.asarray(rhs, jnp.float32)
+    got = jax.jit(lambda c, r: lower_solve(c, r, preset))(c32, r32)
+    assert diagonal_solves(pytest.MonkeyPatch(), lambda: lower_solve(c32, r32, preset)) == 2
+    ref = np.linalg.solve(chol, rhs)
+    assert np.linalg.norm(got - ref) / np.linalg.norm(ref) < 1e-5
+
+
+def test_unknown_form_is_an_error():
+    with pytest.raises(ValueError, match="triangular solve must be one of"):
+        lower_solve(jnp.eye(3), jnp.ones(3), HIGHEST, "cublas")
+
+
+def test_learner_with_blocked_solves_learns_the_same(x64, monkeypatch):
+    """Three iterations of a small arm with every wide solve blocked (8 rows per block, so the
+    factor of capacity 96 takes 12) repeat the one-solve learner to rounding."""
+    from envs.arm import PlanarArm
+    from kdpp_jax.learner import LearnerConfig, make_learner
+
+    monkeypatch.setattr(linalg, "SOLVE_BLOCK", 8)
+    cfg = LearnerConfig(num_trajectories=4, steps_per_trajectory=12, test_steps=12,
+                        max_iterations=3, dictionary_capacity=96, chunk_size=32,
+                        state_length_scale=1.0)
+    states = {}
+    for solve in ("xla", "blocked"):
+        learner = make_learner(PlanarArm(3), cfg, dtype=jnp.float64, solve=solve)
+        step = jax.jit(learner.iteration)
+        state = learner.init()
+        for t in range(3):
+            state, m = step(state, jax.random.PRNGKey(t))
+            assert bool(m["solve_ok"])
+        states[solve] = state
+    a, b = states["xla"], states["blocked"]
+    assert int(a.dictionary.count) == int(b.dictionary.count) > 20
+    np.testing.assert_allclose(b.dictionary.chol, a.dictionary.chol, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(b.gram, a.gram, rtol=0, atol=1e-9 * float(jnp.abs(a.gram).max()))
+    # alpha itself carries the factor's conditioning; the preferences it defines are what agree
+    obs = a.samples.obs[:int(a.samples.count)]
+    psi = [learner.preferences_fn(s.dictionary, s.alpha, s.hyper.kernel)(obs) for s in (a, b)]
+    np.testing.assert_allclose(psi[1], psi[0], rtol=0, atol=1e-8 * float(jnp.abs(psi[0]).max()))
