@@ -41,7 +41,8 @@ class RunConfig:
     seeds: int = 1
     #: matmul precision of kernel and preference products: "highest" (true float32), "high",
     #: "default", or (float32 runs only) one of XLA's split float32 algorithms "bf16x6", "bf16x3",
-    #: "tf32x3" (GPU only); see kdpp_jax.kernels and README "Numerics"
+    #: "tf32x3" (on a GPU; elsewhere they run as "highest"); see kdpp_jax.kernels and README
+    #: "Numerics"
     precision: str = "highest"
     #: the form of the learner's wide triangular solves against the dictionary factor: "xla" (one
     #: solve) or "blocked" (matmuls and small diagonal solves); see kdpp_jax.linalg (KDPP only)

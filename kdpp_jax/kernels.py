@@ -55,8 +55,8 @@ def matmul_precision(name: str, dtype=jnp.float32, backend: str | None = None):
 
     The float32 dot algorithms exist for a GPU's tensor cores. Elsewhere they resolve to
     ``HIGHEST`` with a warning: a CPU's float32 matmul is true float32 already, and XLA's CPU
-    backend implements the algorithms for some dots and not others (matrix-vector products fail
-    to compile). Raises ``ValueError`` for an unknown name and for a float32 algorithm asked for
+    backend implements the algorithms for some dots and not others (a vector-vector product
+    fails to compile). Raises ``ValueError`` for an unknown name and for a float32 algorithm asked for
     in another dtype."""
     if name not in MATMUL_PRECISIONS:
         raise ValueError(f"unknown matmul precision {name!r}; one of "
