@@ -13,8 +13,10 @@ Writes to DIR (default ``runs/<config name>``):
 * ``metrics.jsonl``: one line per (iteration, seed);
 * ``summary.json``: success rate, iterations to success per seed (null where not reached), dictionary
   sizes, wall time, whether any buffer filled, the algorithm and its feature count, peak memory;
-  for a baseline too large to run (:class:`kdpp_jax.baselines.Intractable`), ``"status":
-  "intractable"`` and the reason instead, with no metrics;
+  for a baseline too large to run (:class:`kdpp_jax.baselines.Intractable`: its estimated dual
+  system is above ``algo.max_dual_gb``, or its compiled iteration needs more memory than the device
+  has, checked before the first iteration runs), ``"status": "intractable"`` and the reason
+  instead, with no metrics;
 * ``ckpt-NNNNN.npz``: the full learner state after NNNNN iterations, saved atomically after every
   iteration (the newest two are kept; :mod:`kdpp_jax.checkpoint`).
 
@@ -125,8 +127,46 @@ def seed_batched(learner, fn):
     return jax.jit(jax.vmap(fn))
 
 
+class DoesNotFit(Exception):
+    """The compiled iteration needs more memory than the device has (one-line message)."""
+
+    def __init__(self, need: int, limit: int):
+        super().__init__(f"the compiled iteration needs {need / 1e9:.1f} GB "
+                         f"(XLA's memory analysis), more than the {limit / 1e9:.1f} GB the device "
+                         "has")
+        self.need, self.limit = need, limit
+
+
+def device_memory_bytes() -> int | None:
+    """What one program may use on the default device: the allocator's limit on a GPU, the
+    machine's physical memory on the CPU; None where neither is known."""
+    import jax
+
+    stats = getattr(jax.devices()[0], "memory_stats", lambda: None)()
+    if stats and stats.get("bytes_limit"):
+        return int(stats["bytes_limit"])
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def compiled_bytes(compiled) -> int | None:
+    """Arguments, outputs and temporaries of a compiled program (``memory_analysis``), less what
+    outputs alias of the arguments; None where the backend does not say."""
+    try:
+        m = compiled.memory_analysis()
+    except Exception:  # noqa: BLE001 - not every backend implements it
+        return None
+    if m is None:
+        return None
+    return int(m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes
+               - m.alias_size_in_bytes)
+
+
 def run_batched(learner, state, seed_keys, max_iterations: int, on_iteration=None,
-                start_iteration: int = 0, success_at=None, after_iteration=None):
+                start_iteration: int = 0, success_at=None, after_iteration=None,
+                memory_limit: int | None = None):
     """Runs a batch of independent learners (leading axis B of ``state`` and ``seed_keys``) in one
     vmapped, jitted program until each succeeds or ``max_iterations`` pass (``jax.lax.map`` over
     the seeds instead of ``vmap`` for a learner whose ``seed_batching`` is ``"map"``).
@@ -137,6 +177,9 @@ def run_batched(learner, state, seed_keys, max_iterations: int, on_iteration=Non
     Iteration t uses the keys ``fold_in(seed_keys[b], t)``, so a run resumed with
     ``start_iteration`` (iterations already done) and the ``success_at`` of the interrupted run
     repeats the uninterrupted one.
+    With ``memory_limit`` (bytes), the iteration is compiled ahead of its first call and
+    :class:`DoesNotFit` raised, before anything runs, if XLA's memory analysis of it exceeds the
+    limit (the compiled program is then the one that runs; one device only).
     Returns ``(final_state, success_at)`` with ``success_at[b]`` the 1-based iteration of the first
     successful test rollout, or None.
     """
@@ -153,6 +196,12 @@ def run_batched(learner, state, seed_keys, max_iterations: int, on_iteration=Non
         state = learner.place(state)
     b = seed_keys.shape[0]
     success_at = [None] * b if success_at is None else list(success_at)
+    if memory_limit is not None and start_iteration < max_iterations:
+        keys = jax.vmap(lambda kk: jax.random.fold_in(kk, start_iteration))(seed_keys)
+        step = step.lower(state, keys, jnp.ones((b,), bool)).compile()
+        need = compiled_bytes(step)
+        if need is not None and need > memory_limit:
+            raise DoesNotFit(need, memory_limit)
     for t in range(start_iteration, max_iterations):
         if all(s is not None for s in success_at):
             break
@@ -409,12 +458,22 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
         if stop:
             raise Interrupted(t + 1)
 
+    # the DPP/LSPI duals are N x N per seed: check the compiled program fits before running it
+    memory_limit = device_memory_bytes() if cfg.algo.name in ("dpp", "lspi") else None
     try:
         if stop:  # Ctrl-C during compilation or loading
             raise Interrupted(start)
         state, success_at = run_batched(learner, state, seed_keys, cfg.kdpp.max_iterations,
                                         on_iteration, start_iteration=start,
-                                        success_at=success_at, after_iteration=after_iteration)
+                                        success_at=success_at, after_iteration=after_iteration,
+                                        memory_limit=memory_limit)
+    except DoesNotFit as e:
+        n = learner.config.store_capacity
+        f = int(getattr(learner, "feature_count", 0))
+        return _report_intractable(cfg, out_dir, label, Intractable(
+            f"{cfg.algo.name}: the dual system over {n} stored samples fits algo.max_dual_gb = "
+            f"{cfg.algo.max_dual_gb:g} GB by its estimate, but {e}", f,
+            f * f * learner.dtype.itemsize, n, e.need), resume)
     finally:
         log.close()
         progress.close()

@@ -488,3 +488,30 @@ def test_kdpp_train_reports_intractable_and_bad_names(tmp_path, capsys, restore_
                    "got 'lsp' (did you mean 'lspi'?)"]
     assert main([str(cfg), "--out", str(out), "--set", "algo.ridge=-1"]) == 2
     assert "algo.ridge must be > 0" in capsys.readouterr().err
+
+
+def test_kdpp_train_reports_a_compiled_program_too_big_for_the_device(tmp_path, capsys,
+                                                                       restore_x64, monkeypatch):
+    """Within algo.max_dual_gb by the estimate, but above what the device has by XLA's memory
+    analysis of the compiled iteration: reported as intractable before anything runs."""
+    from kdpp_jax import train
+
+    limits = []
+
+    def small_device():
+        limits.append(1)
+        return 10**5  # 100 kB: less than the tiny DPP's N x N dual system
+
+    monkeypatch.setattr(train, "device_memory_bytes", small_device)
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY_TOML)
+    out = tmp_path / "run"
+    assert train.main([str(cfg), "--quiet", "--out", str(out), "--set", "algo.name=dpp"]) == 0
+    line = capsys.readouterr().out.strip()
+    assert limits and "the compiled iteration needs" in line and "more than the 0.0 GB" in line
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "intractable" and summary["dual_bytes"] > 10**5
+    assert not (out / "metrics.jsonl").exists() and not list(out.glob("ckpt-*"))
+    # KDPP is not checked (its memory is O(chunk x C + C^2))
+    assert train.main([str(cfg), "--quiet", "--out", str(tmp_path / "k")]) == 0
+    assert len(limits) == 1
