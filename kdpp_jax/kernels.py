@@ -46,7 +46,7 @@ MATMUL_PRECISIONS = {
     "tf32x3": _ALGORITHMS.TF32_TF32_F32_X3,
 }
 #: the names in :data:`MATMUL_PRECISIONS` that are float32 dot algorithms
-FLOAT32_ALGORITHMS = ("bf16x6", "bf16x3", "tf32x3")
+FLOAT32_ALGORITHMS = tuple(n for n, p in MATMUL_PRECISIONS.items() if isinstance(p, _ALGORITHMS))
 
 
 def matmul_precision(name: str, dtype=jnp.float32, backend: str | None = None):
@@ -56,8 +56,8 @@ def matmul_precision(name: str, dtype=jnp.float32, backend: str | None = None):
     The float32 dot algorithms exist for a GPU's tensor cores. Elsewhere they resolve to
     ``HIGHEST`` with a warning: a CPU's float32 matmul is true float32 already, and XLA's CPU
     backend implements the algorithms for some dots and not others (a vector-vector product
-    fails to compile). Raises ``ValueError`` for an unknown name and for a float32 algorithm asked for
-    in another dtype."""
+    fails to compile). Raises ``ValueError`` for an unknown name and for a float32 algorithm
+    asked for in another dtype."""
     if name not in MATMUL_PRECISIONS:
         raise ValueError(f"unknown matmul precision {name!r}; one of "
                          f"{', '.join(map(repr, MATMUL_PRECISIONS))}")

@@ -240,12 +240,12 @@ def build_learner(cfg: Config):
 
     if cfg.run.x64:
         jax.config.update("jax_enable_x64", True)
-    from kdpp_jax.kernels import FLOAT32_ALGORITHMS, matmul_precision, precision_runs_here
+    from kdpp_jax.kernels import matmul_precision, precision_runs_here
     from kdpp_jax.learner import make_learner
 
     dtype = jnp.float64 if cfg.run.x64 else jnp.float32
     precision = matmul_precision(cfg.run.precision, dtype)
-    if cfg.run.precision in FLOAT32_ALGORITHMS:
+    if isinstance(precision, jax.lax.DotAlgorithmPreset):  # an algorithm, resolved for a GPU
         reason = precision_runs_here(precision, dtype)
         if reason is not None:
             raise ConfigError(f"run.precision = {cfg.run.precision!r} does not run on this "

@@ -54,6 +54,7 @@ QUICK_SIZES = [("hand-small", 500, 625, 360, 24, 12), ("scale-small", 4_000, 41,
 PRECISIONS = ("highest", "high", "default")
 
 
+@functools.lru_cache(maxsize=None)
 def bench_precisions() -> tuple[str, ...]:
     """:data:`PRECISIONS`, and on a GPU the float32 dot algorithms that compile there
     (``kdpp_jax.kernels.FLOAT32_ALGORITHMS``: split bfloat16 / TF32 products on the tensor
