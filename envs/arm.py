@@ -13,6 +13,15 @@ Actions: each joint moves by +0.0875 rad, -0.0875 rad or holds (then clipped to 
   "hold" actions in that count are one and the same transition and one and the same kernel point
   (action code 0), so duplicating them would only over-weight holding in the soft-max operator and
   in exploration. We keep one hold: 2N + 1 distinct actions (21 at N = 10, 41 at N = 20).
+* ``action_set="single_3n"``: the same moves as the paper counts them, 3 x N actions (decrease,
+  hold, increase of each joint in turn, 30 at N = 10), so hold appears N times. Under a soft-max
+  (exploration, Eq. 20, and the DPP operator, Eq. 6) hold then weighs N times a move: the
+  exploring arm holds about a third of the time instead of 1/(2N + 1), and the operator's
+  continuation from a state near the target stays near it. This is a reading of the paper's
+  count, offered because the greedy policy with one hold passes through the target without
+  stopping; the N holds share one transition and one kernel point. Measured at 10 DOF with 10 x 50
+  samples (docs/results.md, "Tuning"): 14 of 30 seeds against 18 of 30 with one hold, and hold
+  still never greedy at the stored states inside the success radius, so the configs keep one.
 * ``action_set="auto"`` (default): product for N <= 4, single otherwise, as in the paper.
 
 ``action_codes`` are what the kernel sees of an action (``increments`` are what the step does):
@@ -54,7 +63,13 @@ def arm_action_codes(num_joints: int, action_set: str) -> np.ndarray:
                 c[j] = sign
                 codes.append(c)
         return np.stack(codes)
-    raise ValueError(f"action_set must be 'product', 'single' or 'auto', got {action_set!r}")
+    if action_set == "single_3n":
+        codes = np.zeros((3 * num_joints, num_joints), np.float32)
+        for j in range(num_joints):
+            codes[3 * j:3 * j + 3, j] = (-1.0, 0.0, 1.0)
+        return codes
+    raise ValueError(
+        f"action_set must be 'product', 'single', 'single_3n' or 'auto', got {action_set!r}")
 
 
 ACTION_CODINGS = ("signed", "per_joint", "one_hot")
@@ -62,14 +77,17 @@ ACTION_CODINGS = ("signed", "per_joint", "one_hot")
 
 def kernel_action_codes(increments: np.ndarray, coding: str) -> np.ndarray:
     """The kernel's codes for an ``(A, N)`` increment table in {-1, 0, 1} (module docstring):
-    ``signed`` ``(A, N)``, ``per_joint`` ``(A, 3N)``, ``one_hot`` ``(A, A)``."""
+    ``signed`` ``(A, N)``, ``per_joint`` ``(A, 3N)``, ``one_hot`` ``(A, U)`` for U distinct moves
+    (U = A but for ``single_3n``)."""
     inc = np.asarray(increments, np.float32)
     if coding == "signed":
         return inc
     if coding == "per_joint":
         return np.eye(3, dtype=np.float32)[(inc + 1).astype(int)].reshape(inc.shape[0], -1)
-    if coding == "one_hot":
-        return np.eye(inc.shape[0], dtype=np.float32)
+    if coding == "one_hot":  # one code per distinct move: repeated holds share one
+        _, first, inverse = np.unique(inc, axis=0, return_index=True, return_inverse=True)
+        rank = np.argsort(np.argsort(first))  # number distinct moves in table order
+        return np.eye(len(first), dtype=np.float32)[rank[inverse.reshape(-1)]]
     raise ValueError(f"action_coding must be one of {ACTION_CODINGS}, got {coding!r}")
 
 

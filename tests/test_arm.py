@@ -37,6 +37,11 @@ def test_action_tables():
     single = arm_action_codes(10, "single")
     assert single.shape == (21, 10) and len({tuple(r) for r in single}) == 21
     assert np.all(np.abs(single).sum(1) <= 1)
+    paper = arm_action_codes(10, "single_3n")  # the paper's 3 x N count: the N holds repeat
+    assert paper.shape == (30, 10)
+    assert {tuple(r) for r in paper} == {tuple(r) for r in single}
+    np.testing.assert_array_equal(np.abs(paper).sum(1).reshape(10, 3), [[1, 0, 1]] * 10)
+    np.testing.assert_array_equal(paper.reshape(10, 3, 10).sum(1), 0.0)  # -1, 0, +1 per joint
     assert PlanarArm(4).action_codes.shape == (81, 4)
     assert PlanarArm(10).action_codes.shape == (21, 10)
     with pytest.raises(ValueError):
@@ -102,3 +107,18 @@ def test_vmapped_rollout_shapes(maybe_jit):
     assert metrics["distance"].shape == (5, 7) and final.obs.shape == (5, 3)
     np.testing.assert_allclose(tr.next_obs[:, :-1], tr.obs[:, 1:])
     assert bool(jnp.all(jnp.abs(tr.obs) <= math.pi / 2 + 1e-6))
+
+
+def test_repeated_holds_share_one_transition_and_one_kernel_point():
+    """single_3n: every code of a hold is the same point under every coding, and steps alike."""
+    for coding in ("signed", "per_joint", "one_hot"):
+        env = PlanarArm(3, action_set="single_3n", action_coding=coding)
+        codes = np.asarray(env.action_codes)
+        holds = np.flatnonzero(np.abs(np.asarray(env.increments)).sum(1) == 0)
+        np.testing.assert_array_equal(holds, [1, 4, 7])
+        np.testing.assert_array_equal(codes[holds], np.broadcast_to(codes[1], (3, codes.shape[1])))
+        assert len({tuple(r) for r in codes}) == 7  # 2N + 1 distinct kernel points
+    s = env.step(env.reset(jax.random.PRNGKey(0)), jnp.int32(2))  # joint 0 up
+    for a in (1, 4, 7):
+        np.testing.assert_array_equal(env.step(s, jnp.int32(a)).obs, s.obs)
+
