@@ -61,3 +61,70 @@ def test_link_points_by_hand():
 
     pts = link_points(np.array([np.pi / 2, -np.pi / 2]))
     np.testing.assert_allclose(pts, [[0, 0], [0, 0.5], [0.5, 0.5]], atol=1e-12)
+
+
+GOAL_TOML = """
+[env]
+name = "arm"
+num_joints = 3
+success_reward = -50.0
+
+[kdpp]
+num_trajectories = 2
+steps_per_trajectory = 4
+test_steps = 4
+max_iterations = 1
+dictionary_capacity = 8
+chunk_size = 16
+
+[run]
+seeds = 2
+"""
+
+
+def test_greedy_at_goal_reads_hold_from_a_checkpoint(tmp_path):
+    """One dictionary point at (s0, hold): weight +1 makes hold greedy at every state, -1 the worst
+    action; the inside count is the numpy reward test on the stored states."""
+    sys.path.insert(0, str(ROOT / "scripts"))
+    import jax.numpy as jnp
+    import numpy as np
+    from greedy_at_goal import greedy_at_goal, main
+
+    from kdpp_jax.checkpoint import save_checkpoint
+    from kdpp_jax.config import load_config
+    from kdpp_jax.train import build_learner, stack_states
+
+    (tmp_path / "goal.toml").write_text(GOAL_TOML)
+    cfg = load_config(tmp_path / "goal.toml")
+    run = tmp_path / "run"
+    assert main([str(run)]) == 2  # no run directory yet: a clear error, not a traceback
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps(cfg.to_dict()))
+    assert main([str(run)]) == 2  # no checkpoint
+    learner = build_learner(cfg)
+    env = learner.env
+    obs = np.random.default_rng(0).uniform(-1.2, 1.2, (16, 3)).astype(np.float32)
+    tip = np.stack([np.cumsum(np.cos(np.cumsum(obs, 1)), 1)[:, -1],
+                    np.cumsum(np.sin(np.cumsum(obs, 1)), 1)[:, -1]], 1) / 3
+    inside = -1000 * np.sum((tip - [0.683, 0.0]) ** 2, 1) > -50.0
+    assert 0 < inside.sum() < 16
+    hold = int(np.flatnonzero(np.all(np.asarray(env.increments) == 0, 1))[0])
+    states = []
+    for weight in (1.0, -1.0):
+        s = learner.init()
+        d = s.dictionary._replace(
+            states=s.dictionary.states.at[0].set(jnp.asarray(obs[0], s.dictionary.states.dtype)),
+            actions=s.dictionary.actions.at[0].set(env.action_codes[hold]),
+            count=jnp.asarray(1, s.dictionary.count.dtype))
+        samples = s.samples._replace(obs=s.samples.obs.at[:16].set(obs),
+                                     count=jnp.asarray(16, s.samples.count.dtype))
+        states.append(s._replace(dictionary=d, alpha=s.alpha.at[0].set(weight), samples=samples))
+    save_checkpoint(run, stack_states(states), 1, [None, 1], {}, cfg.to_dict())
+    plus, minus = greedy_at_goal(run)
+    assert plus["inside"] == minus["inside"] == int(inside.sum())
+    assert plus["stored"] == 16 and minus["success_at"] == 1
+    assert plus["hold_greedy"] == plus["inside"] and plus["gap_over_spread"] == 0.0
+    assert minus["hold_greedy"] == 0 and minus["gap_over_spread"] == 1.0
+    assert minus["moves_above_hold"] == len(env.increments) - 1
+    assert main([str(run), "--json", str(tmp_path / "rows.json")]) == 0
+    assert len(json.loads((tmp_path / "rows.json").read_text())) == 2

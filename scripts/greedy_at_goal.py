@@ -1,0 +1,116 @@
+"""Does the learned greedy policy hold at the goal? Per seed of an arm run's newest checkpoint.
+
+For every stored state inside the success region (the arm's reward at the state above
+``success_reward``: the end effector within 3.2 cm of the target), Psi(s, .) of the checkpoint's
+dictionary and weights is evaluated and compared across actions:
+
+* ``hold_greedy``: states where a hold action (all increments 0) attains the maximum of Psi;
+* ``moves_above_hold``: the median number of actions whose preference is above hold's;
+* ``gap_over_spread``: the median of (max Psi - Psi(hold)) / (max Psi - min Psi), 0 when hold is
+  greedy, 1 when it is the worst action.
+
+A seed that met the criterion is frozen at success, so its row describes Psi then. Usage::
+
+    python3 scripts/greedy_at_goal.py RUN_DIR [--json OUT.json]
+
+RUN_DIR is a ``kdpp-train`` output directory of an arm config with at least one checkpoint
+(``--checkpoint-every`` other than 0).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def hold_actions(increments) -> np.ndarray:
+    """Indices of the actions that move no joint."""
+    inc = np.asarray(increments)
+    return np.flatnonzero(np.all(inc == 0, axis=1))
+
+
+def compare_hold(prefs: np.ndarray, holds: np.ndarray) -> dict:
+    """Hold against the other actions over the rows of ``prefs`` ``(n, |A|)`` (see the module
+    docstring); ``n`` may be 0."""
+    n = len(prefs)
+    if n == 0:
+        return {"inside": 0, "hold_greedy": 0, "moves_above_hold": None, "gap_over_spread": None}
+    top, bottom = prefs.max(1), prefs.min(1)
+    hold = prefs[:, holds].max(1)
+    spread = np.where(top > bottom, top - bottom, 1.0)
+    return {
+        "inside": n,
+        "hold_greedy": int(np.sum(hold >= top)),
+        "moves_above_hold": float(np.median(np.sum(prefs > hold[:, None], axis=1))),
+        "gap_over_spread": float(np.median((top - hold) / spread)),
+    }
+
+
+def greedy_at_goal(run_dir) -> list[dict]:
+    """One row per seed of the newest checkpoint in ``run_dir`` (module docstring)."""
+    import jax
+
+    from kdpp_jax.checkpoint import list_checkpoints, load_latest_checkpoint
+    from kdpp_jax.config import ConfigError, config_from_dict
+    from kdpp_jax.train import build_learner, stack_states
+
+    run_dir = Path(run_dir)
+    if not (run_dir / "config.json").is_file():
+        raise ConfigError(f"{run_dir} has no config.json (not a kdpp-train run directory)")
+    if not list_checkpoints(run_dir):
+        raise ConfigError(f"{run_dir} has no checkpoint (run kdpp-train with --checkpoint-every > 0)")
+    cfg = config_from_dict(json.loads((run_dir / "config.json").read_text()))
+    if cfg.algo.name != "kdpp":
+        raise ConfigError(f"algo.name = {cfg.algo.name!r}: this reads KDPP checkpoints only")
+    learner = build_learner(cfg)
+    env = learner.env
+    if not hasattr(env, "increments"):
+        raise ConfigError(f"env {cfg.env['name']!r} has no hold action (the arm has)")
+    holds = hold_actions(env.increments)
+    template = stack_states([learner.init()] * cfg.run.seeds)
+    ck = load_latest_checkpoint(run_dir, template, cfg.to_dict(), force=True)
+    rows = []
+    for k in range(cfg.run.seeds):
+        s = jax.tree_util.tree_map(lambda x, k=k: x[k], ck.state)
+        count = int(s.samples.count)
+        obs = s.samples.obs[:count]
+        inside = obs[np.asarray(env.reward(obs)) > env.success_reward]
+        prefs = learner.preferences_fn(s.dictionary, s.alpha, s.hyper.kernel)
+        p = np.asarray(prefs(inside)) if len(inside) else np.zeros((0, len(env.increments)))
+        row = {"seed": k, "success_at": ck.success_at[k], "stored": count}
+        row.update(compare_hold(p, holds))
+        rows.append(row)
+    return rows
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("run_dir")
+    p.add_argument("--json", help="also write the rows here")
+    args = p.parse_args(argv)
+    from kdpp_jax.config import ConfigError
+
+    try:
+        rows = greedy_at_goal(args.run_dir)
+    except ConfigError as e:
+        print(f"greedy_at_goal: {e}", file=sys.stderr)
+        return 2
+    print("| seed | success at | stored states | inside the success region | hold greedy "
+          "| moves above hold, median | gap / spread, median |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for r in rows:
+        fmt = lambda v: "-" if v is None else (f"{v:.3g}" if isinstance(v, float) else str(v))  # noqa: E731
+        print("| " + " | ".join(fmt(r[k]) for k in ("seed", "success_at", "stored", "inside",
+                                                   "hold_greedy", "moves_above_hold",
+                                                   "gap_over_spread")) + " |")
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
