@@ -142,6 +142,11 @@ class PlanarArm(Environment):
         self.observation_bounds = (np.full(num_joints, -self.joint_limit),
                                    np.full(num_joints, self.joint_limit))
 
+    @property
+    def hold_actions(self) -> np.ndarray:
+        """Indices of the actions that move no joint (one, or N with ``single_3n``)."""
+        return np.flatnonzero(np.all(np.asarray(self.increments) == 0, axis=1))
+
     def reward(self, theta: jax.Array) -> jax.Array:
         d = end_effector(theta) - self.target
         return -self.reward_scale * jnp.sum(d * d, axis=-1)

@@ -27,12 +27,6 @@ from pathlib import Path
 import numpy as np
 
 
-def hold_actions(increments) -> np.ndarray:
-    """Indices of the actions that move no joint."""
-    inc = np.asarray(increments)
-    return np.flatnonzero(np.all(inc == 0, axis=1))
-
-
 def compare_hold(prefs: np.ndarray, holds: np.ndarray) -> dict:
     """Hold against the other actions over the rows of ``prefs`` ``(n, |A|)`` (see the module
     docstring); ``n`` may be 0."""
@@ -68,9 +62,9 @@ def greedy_at_goal(run_dir) -> list[dict]:
         raise ConfigError(f"algo.name = {cfg.algo.name!r}: this reads KDPP checkpoints only")
     learner = build_learner(cfg)
     env = learner.env
-    if not hasattr(env, "increments"):
+    if not hasattr(env, "hold_actions"):
         raise ConfigError(f"env {cfg.env['name']!r} has no hold action (the arm has)")
-    holds = hold_actions(env.increments)
+    holds = env.hold_actions
     template = stack_states([learner.init()] * cfg.run.seeds)
     ck = load_latest_checkpoint(run_dir, template, cfg.to_dict(), force=True)
     rows = []
@@ -80,7 +74,7 @@ def greedy_at_goal(run_dir) -> list[dict]:
         obs = s.samples.obs[:count]
         inside = obs[np.asarray(env.reward(obs)) > env.success_reward]
         prefs = learner.preferences_fn(s.dictionary, s.alpha, s.hyper.kernel)
-        p = np.asarray(prefs(inside)) if len(inside) else np.zeros((0, len(env.increments)))
+        p = np.asarray(prefs(inside)) if len(inside) else np.zeros((0, len(env.action_codes)))
         row = {"seed": k, "success_at": ck.success_at[k], "stored": count}
         row.update(compare_hold(p, holds))
         rows.append(row)
@@ -102,8 +96,10 @@ def main(argv=None) -> int:
     print("| seed | success at | stored states | inside the success region | hold greedy "
           "| moves above hold, median | gap / spread, median |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
+    def fmt(v):
+        return "-" if v is None else (f"{v:.3g}" if isinstance(v, float) else str(v))
+
     for r in rows:
-        fmt = lambda v: "-" if v is None else (f"{v:.3g}" if isinstance(v, float) else str(v))  # noqa: E731
         print("| " + " | ".join(fmt(r[k]) for k in ("seed", "success_at", "stored", "inside",
                                                    "hold_greedy", "moves_above_hold",
                                                    "gap_over_spread")) + " |")

@@ -116,9 +116,9 @@ def test_repeated_holds_share_one_transition_and_one_kernel_point():
         codes = np.asarray(env.action_codes)
         holds = np.flatnonzero(np.abs(np.asarray(env.increments)).sum(1) == 0)
         np.testing.assert_array_equal(holds, [1, 4, 7])
+        np.testing.assert_array_equal(env.hold_actions, holds)
         np.testing.assert_array_equal(codes[holds], np.broadcast_to(codes[1], (3, codes.shape[1])))
         assert len({tuple(r) for r in codes}) == 7  # 2N + 1 distinct kernel points
     s = env.step(env.reset(jax.random.PRNGKey(0)), jnp.int32(2))  # joint 0 up
     for a in (1, 4, 7):
         np.testing.assert_array_equal(env.step(s, jnp.int32(a)).obs, s.obs)
-

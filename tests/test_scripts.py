@@ -104,11 +104,11 @@ def test_greedy_at_goal_reads_hold_from_a_checkpoint(tmp_path):
     learner = build_learner(cfg)
     env = learner.env
     obs = np.random.default_rng(0).uniform(-1.2, 1.2, (16, 3)).astype(np.float32)
-    tip = np.stack([np.cumsum(np.cos(np.cumsum(obs, 1)), 1)[:, -1],
-                    np.cumsum(np.sin(np.cumsum(obs, 1)), 1)[:, -1]], 1) / 3
+    angles = np.cumsum(obs, 1)
+    tip = np.stack([np.cos(angles).sum(1), np.sin(angles).sum(1)], 1) / 3
     inside = -1000 * np.sum((tip - [0.683, 0.0]) ** 2, 1) > -50.0
     assert 0 < inside.sum() < 16
-    hold = int(np.flatnonzero(np.all(np.asarray(env.increments) == 0, 1))[0])
+    hold = int(env.hold_actions[0])
     states = []
     for weight in (1.0, -1.0):
         s = learner.init()
