@@ -160,9 +160,13 @@ class PlanarArm(Environment):
         theta = jnp.zeros((self.num_joints,), jnp.float32)
         return self._state(theta, jnp.zeros((), jnp.float32))
 
-    def step(self, state: State, action: jax.Array) -> State:
+    def next_angles(self, theta: jax.Array, action: jax.Array) -> jax.Array:
+        """The joint angles one step of ``action`` leads to from ``theta`` (clipped to the limits)."""
         delta = self.step_size * self.increments[action]
-        theta = jnp.clip(state.pipeline_state + delta, -self.joint_limit, self.joint_limit)
+        return jnp.clip(theta + delta, -self.joint_limit, self.joint_limit)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        theta = self.next_angles(state.pipeline_state, action)
         return self._state(theta, self.reward(theta))
 
     def success(self, state: State) -> jax.Array:

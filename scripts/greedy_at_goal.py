@@ -9,9 +9,23 @@ dictionary and weights is evaluated and compared across actions:
 * ``gap_over_spread``: the median of (max Psi - Psi(hold)) / (max Psi - min Psi), 0 when hold is
   greedy, 1 when it is the worst action.
 
+And what the greedy action does, from the arm's own step (``env.next_angles``, exact):
+
+* ``hold_best_one_step``: states where no action reaches a higher reward in one step than hold
+  (the reward now). On a redundant arm this is rare: some joint's move almost always brings the
+  end effector closer, so an exact Q need not make hold greedy away from the target's centre;
+* ``greedy_stays``: states where the greedy action's next state is still inside the region;
+* ``greedy_closer``: states where the greedy action does not lower the reward;
+* ``random_stays``, ``random_closer``: the same two counts expected of a uniformly random action
+  (the baseline for a Psi that orders the actions no better than chance near the target).
+
 A seed that met the criterion is frozen at success, so its row describes Psi then. Usage::
 
     python3 scripts/greedy_at_goal.py RUN_DIR [--json OUT.json]
+    python3 scripts/greedy_at_goal.py --pool OUT.json [OUT.json ...]
+
+``--pool`` reads rows written by ``--json`` (one or more runs) and prints the shares over all
+inside states of the successful and of the failed seeds (the table in docs/results.md, "Tuning").
 
 RUN_DIR is a ``kdpp-train`` output directory of an arm config with at least one checkpoint
 (``--checkpoint-every`` other than 0).
@@ -42,6 +56,38 @@ def compare_hold(prefs: np.ndarray, holds: np.ndarray) -> dict:
         "moves_above_hold": float(np.median(np.sum(prefs > hold[:, None], axis=1))),
         "gap_over_spread": float(np.median((top - hold) / spread)),
     }
+
+
+def compare_moves(prefs: np.ndarray, now: np.ndarray, after: np.ndarray,
+                  success_reward: float) -> dict:
+    """The greedy action's effect over the rows of ``prefs`` ``(n, |A|)``: ``now`` ``(n,)`` is the
+    reward at each state, ``after`` ``(n, |A|)`` the reward after each action (module docstring)."""
+    if len(prefs) == 0:
+        return {"hold_best_one_step": 0, "greedy_stays": 0, "greedy_closer": 0,
+                "random_stays": 0.0, "random_closer": 0.0}
+    greedy_after = np.take_along_axis(after, prefs.argmax(1)[:, None], 1)[:, 0]
+    return {
+        "hold_best_one_step": int(np.sum(after.max(1) <= now)),
+        "greedy_stays": int(np.sum(greedy_after > success_reward)),
+        "greedy_closer": int(np.sum(greedy_after >= now)),
+        "random_stays": float(np.sum(np.mean(after > success_reward, 1))),
+        "random_closer": float(np.sum(np.mean(after >= now[:, None], 1))),
+    }
+
+
+def pool_rows(rows: list[dict]) -> dict:
+    """Shares of the inside states over the successful (``"succeeded"``) and the failed
+    (``"failed"``) seeds of ``rows``: ``inside`` (a count), then ``hold_best_one_step``,
+    ``greedy_stays``, ``random_stays``, ``greedy_closer``, ``random_closer`` as fractions (None
+    where no state is inside)."""
+    keys = ("hold_best_one_step", "greedy_stays", "random_stays", "greedy_closer", "random_closer")
+    out = {}
+    for name, ok in (("succeeded", True), ("failed", False)):
+        group = [r for r in rows if (r["success_at"] is not None) == ok]
+        n = sum(r["inside"] for r in group)
+        out[name] = {"seeds": len(group), "inside": n}
+        out[name].update({k: (sum(r[k] for r in group) / n if n else None) for k in keys})
+    return out
 
 
 def greedy_at_goal(run_dir) -> list[dict]:
@@ -77,15 +123,34 @@ def greedy_at_goal(run_dir) -> list[dict]:
         p = np.asarray(prefs(inside)) if len(inside) else np.zeros((0, len(env.action_codes)))
         row = {"seed": k, "success_at": ck.success_at[k], "stored": count}
         row.update(compare_hold(p, holds))
+        actions = np.arange(len(env.increments))
+        nxt = jax.vmap(lambda th: jax.vmap(lambda a: env.next_angles(th, a))(actions))(inside)
+        row.update(compare_moves(p, np.asarray(env.reward(inside)), np.asarray(env.reward(nxt)),
+                                 env.success_reward))
         rows.append(row)
     return rows
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("run_dir")
+    p.add_argument("run_dir", nargs="?")
     p.add_argument("--json", help="also write the rows here")
+    p.add_argument("--pool", nargs="+", metavar="JSON", help="pool rows written by --json")
     args = p.parse_args(argv)
+    if args.pool:
+        rows = sum((json.loads(Path(f).read_text()) for f in args.pool), [])
+        pooled = pool_rows(rows)
+        print("| seeds | count | states inside | hold best in one step | greedy stays inside "
+              "(random action) | greedy not farther (random action) |")
+        print("| --- | --- | --- | --- | --- | --- |")
+        for name, g in pooled.items():
+            pct = lambda v: "-" if v is None else f"{v:.0%}"  # noqa: E731
+            print(f"| {name} | {g['seeds']} | {g['inside']} | {pct(g['hold_best_one_step'])} | "
+                  f"{pct(g['greedy_stays'])} ({pct(g['random_stays'])}) | "
+                  f"{pct(g['greedy_closer'])} ({pct(g['random_closer'])}) |")
+        return 0
+    if args.run_dir is None:
+        p.error("RUN_DIR or --pool is needed")
     from kdpp_jax.config import ConfigError
 
     try:
@@ -94,15 +159,18 @@ def main(argv=None) -> int:
         print(f"greedy_at_goal: {e}", file=sys.stderr)
         return 2
     print("| seed | success at | stored states | inside the success region | hold greedy "
-          "| moves above hold, median | gap / spread, median |")
-    print("| --- | --- | --- | --- | --- | --- | --- |")
+          "| moves above hold, median | gap / spread, median | hold best in one step "
+          "| greedy stays inside (random action) | greedy not farther (random action) |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     def fmt(v):
         return "-" if v is None else (f"{v:.3g}" if isinstance(v, float) else str(v))
 
     for r in rows:
-        print("| " + " | ".join(fmt(r[k]) for k in ("seed", "success_at", "stored", "inside",
-                                                   "hold_greedy", "moves_above_hold",
-                                                   "gap_over_spread")) + " |")
+        cells = [fmt(r[k]) for k in ("seed", "success_at", "stored", "inside", "hold_greedy",
+                                     "moves_above_hold", "gap_over_spread", "hold_best_one_step")]
+        cells += [f"{r[g]} ({r[b]:.0f})" for g, b in (("greedy_stays", "random_stays"),
+                                                       ("greedy_closer", "random_closer"))]
+        print("| " + " | ".join(cells) + " |")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2) + "\n")
     return 0

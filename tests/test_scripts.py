@@ -126,5 +126,44 @@ def test_greedy_at_goal_reads_hold_from_a_checkpoint(tmp_path):
     assert plus["hold_greedy"] == plus["inside"] and plus["gap_over_spread"] == 0.0
     assert minus["hold_greedy"] == 0 and minus["gap_over_spread"] == 1.0
     assert minus["moves_above_hold"] == len(env.increments) - 1
+    # hold greedy: the next state is the state, inside and no farther
+    assert plus["greedy_stays"] == plus["greedy_closer"] == plus["inside"]
+    assert minus["greedy_closer"] <= minus["inside"]
     assert main([str(run), "--json", str(tmp_path / "rows.json")]) == 0
     assert len(json.loads((tmp_path / "rows.json").read_text())) == 2
+    assert main(["--pool", str(tmp_path / "rows.json")]) == 0
+
+
+def test_compare_moves_counts_the_greedy_actions_effect():
+    """Three states, three actions (0 = hold): the counts follow from the rewards by hand."""
+    sys.path.insert(0, str(ROOT / "scripts"))
+    import numpy as np
+    from greedy_at_goal import compare_moves
+
+    now = np.array([-0.5, -0.2, -0.9])
+    after = np.array([[-0.5, -0.6, -2.0],   # greedy 1: inside, farther; hold best in one step
+                      [-0.2, -1.5, -0.1],   # greedy 1: leaves (farther); action 2 beats hold
+                      [-0.9, -0.95, -0.4]])  # greedy 2: inside, closer; action 2 beats hold
+    prefs = np.array([[0.0, 1.0, 0.5], [0.0, 2.0, 1.0], [0.0, 0.1, 0.3]])
+    got = compare_moves(prefs, now, after, success_reward=-1.0)
+    assert got == {"hold_best_one_step": 1, "greedy_stays": 2, "greedy_closer": 1,
+                   "random_stays": pytest.approx(2 / 3 + 2 / 3 + 1),
+                   "random_closer": pytest.approx(1 / 3 + 2 / 3 + 2 / 3)}
+    assert compare_moves(prefs[:0], now[:0], after[:0], -1.0)["greedy_stays"] == 0
+
+
+def test_pool_rows_weighs_seeds_by_their_inside_states():
+    sys.path.insert(0, str(ROOT / "scripts"))
+    from greedy_at_goal import pool_rows
+
+    def row(success_at, inside, stays):
+        return {"success_at": success_at, "inside": inside, "hold_best_one_step": 0,
+                "greedy_stays": stays, "random_stays": inside / 2, "greedy_closer": 0,
+                "random_closer": 0.0}
+
+    got = pool_rows([row(3, 10, 9), row(5, 30, 3), row(None, 4, 1), row(None, 0, 0)])
+    assert got["succeeded"]["seeds"] == 2 and got["succeeded"]["inside"] == 40
+    assert got["succeeded"]["greedy_stays"] == pytest.approx(12 / 40)
+    assert got["succeeded"]["random_stays"] == pytest.approx(0.5)
+    assert got["failed"]["seeds"] == 2 and got["failed"]["greedy_stays"] == pytest.approx(0.25)
+    assert pool_rows([row(None, 0, 0)])["failed"]["greedy_stays"] is None
