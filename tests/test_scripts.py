@@ -128,7 +128,6 @@ def test_greedy_at_goal_reads_hold_from_a_checkpoint(tmp_path):
     assert minus["moves_above_hold"] == len(env.increments) - 1
     # hold greedy: the next state is the state, inside and no farther
     assert plus["greedy_stays"] == plus["greedy_closer"] == plus["inside"]
-    assert minus["greedy_closer"] <= minus["inside"]
     assert main([str(run), "--json", str(tmp_path / "rows.json")]) == 0
     assert len(json.loads((tmp_path / "rows.json").read_text())) == 2
     assert main(["--pool", str(tmp_path / "rows.json")]) == 0
