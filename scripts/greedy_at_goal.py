@@ -113,6 +113,10 @@ def greedy_at_goal(run_dir) -> list[dict]:
     holds = env.hold_actions
     template = stack_states([learner.init()] * cfg.run.seeds)
     ck = load_latest_checkpoint(run_dir, template, cfg.to_dict(), force=True)
+    actions = np.arange(len(env.increments))
+    # (n, N) angles -> (n, |A|) reward after each action, from the arm's own step
+    rewards_after = jax.vmap(lambda th: env.reward(
+        jax.vmap(lambda a: env.next_angles(th, a))(actions)))
     rows = []
     for k in range(cfg.run.seeds):
         s = jax.tree_util.tree_map(lambda x, k=k: x[k], ck.state)
@@ -123,10 +127,8 @@ def greedy_at_goal(run_dir) -> list[dict]:
         p = np.asarray(prefs(inside)) if len(inside) else np.zeros((0, len(env.action_codes)))
         row = {"seed": k, "success_at": ck.success_at[k], "stored": count}
         row.update(compare_hold(p, holds))
-        actions = np.arange(len(env.increments))
-        nxt = jax.vmap(lambda th: jax.vmap(lambda a: env.next_angles(th, a))(actions))(inside)
-        row.update(compare_moves(p, np.asarray(env.reward(inside)), np.asarray(env.reward(nxt)),
-                                 env.success_reward))
+        after = np.asarray(rewards_after(inside)) if len(inside) else np.zeros_like(p)
+        row.update(compare_moves(p, np.asarray(env.reward(inside)), after, env.success_reward))
         rows.append(row)
     return rows
 
@@ -139,12 +141,13 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if args.pool:
         rows = sum((json.loads(Path(f).read_text()) for f in args.pool), [])
-        pooled = pool_rows(rows)
+        def pct(v):
+            return "-" if v is None else f"{v:.0%}"
+
         print("| seeds | count | states inside | hold best in one step | greedy stays inside "
               "(random action) | greedy not farther (random action) |")
         print("| --- | --- | --- | --- | --- | --- |")
-        for name, g in pooled.items():
-            pct = lambda v: "-" if v is None else f"{v:.0%}"  # noqa: E731
+        for name, g in pool_rows(rows).items():
             print(f"| {name} | {g['seeds']} | {g['inside']} | {pct(g['hold_best_one_step'])} | "
                   f"{pct(g['greedy_stays'])} ({pct(g['random_stays'])}) | "
                   f"{pct(g['greedy_closer'])} ({pct(g['random_closer'])}) |")
