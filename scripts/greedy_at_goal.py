@@ -14,10 +14,18 @@ And what the greedy action does, from the arm's own step (``env.next_angles``, e
 * ``hold_best_one_step``: states where no action reaches a higher reward in one step than hold
   (the reward now). On a redundant arm this is rare: some joint's move almost always brings the
   end effector closer, so an exact Q need not make hold greedy away from the target's centre;
+* ``greedy_still``: states where the greedy action leaves the angles unchanged: hold, or a move
+  that pushes a joint already at its limit (clipped, so in effect a hold);
 * ``greedy_stays``: states where the greedy action's next state is still inside the region;
 * ``greedy_closer``: states where the greedy action does not lower the reward;
-* ``random_stays``, ``random_closer``: the same two counts expected of a uniformly random action
+* ``random_still``, ``random_stays``, ``random_closer``: the same counts expected of a uniformly
+  random action
   (the baseline for a Psi that orders the actions no better than chance near the target).
+
+The stored angles are stepped in the rollouts' dtype (float32, as ``env.reset`` makes them): a
+joint at its limit holds float32(pi/2), which a float64 step would clip to float64(pi/2), moving
+it by 4e-8 rad and changing the reward by up to ~1e-6, so hold and a push against the limit would
+no longer tie with the reward now as they do in a rollout.
 
 A seed that met the criterion is frozen at success, so its row describes Psi then. Usage::
 
@@ -58,18 +66,41 @@ def compare_hold(prefs: np.ndarray, holds: np.ndarray) -> dict:
     }
 
 
-def compare_moves(prefs: np.ndarray, now: np.ndarray, after: np.ndarray,
+def one_step(env, theta):
+    """From each row of ``theta`` ``(n, N)``, every action's one arm step (``env.next_angles``, in
+    the rollouts' dtype; module docstring): ``(after, still)``, both ``(n, |A|)``: the reward after
+    the action and whether it leaves the angles unchanged."""
+    import jax
+    import jax.numpy as jnp
+
+    theta = jnp.asarray(theta, env.reset(jax.random.PRNGKey(0)).obs.dtype)
+    actions = jnp.arange(len(env.increments))
+    nxt = jax.vmap(lambda th: jax.vmap(lambda a: env.next_angles(th, a))(actions))(theta)
+    return np.asarray(env.reward(nxt)), np.asarray(jnp.all(nxt == theta[:, None, :], -1))
+
+
+def compare_moves(prefs: np.ndarray, after: np.ndarray, still: np.ndarray, holds: np.ndarray,
                   success_reward: float) -> dict:
-    """The greedy action's effect over the rows of ``prefs`` ``(n, |A|)``: ``now`` ``(n,)`` is the
-    reward at each state, ``after`` ``(n, |A|)`` the reward after each action (module docstring)."""
+    """The greedy action's effect over the rows of ``prefs`` ``(n, |A|)``: ``after`` ``(n, |A|)``
+    is the reward after each action, ``still`` whether it leaves the angles unchanged (both as
+    ``one_step`` returns them), ``holds`` the hold actions' indices (module docstring).
+
+    The reward now is read from hold's columns of ``after`` rather than computed apart: the same
+    batch gives the same rounding, so "no action beats hold" and "no farther" are exact (a reward
+    computed apart differs from hold's by up to ~1e-6 and breaks the ties)."""
     if len(prefs) == 0:
-        return {"hold_best_one_step": 0, "greedy_stays": 0, "greedy_closer": 0,
-                "random_stays": 0.0, "random_closer": 0.0}
-    greedy_after = np.take_along_axis(after, prefs.argmax(1)[:, None], 1)[:, 0]
+        return {"hold_best_one_step": 0, "greedy_still": 0, "greedy_stays": 0,
+                "greedy_closer": 0, "random_still": 0.0, "random_stays": 0.0,
+                "random_closer": 0.0}
+    now = after[:, holds].max(1)
+    greedy = prefs.argmax(1)[:, None]
+    greedy_after = np.take_along_axis(after, greedy, 1)[:, 0]
     return {
         "hold_best_one_step": int(np.sum(after.max(1) <= now)),
+        "greedy_still": int(np.sum(np.take_along_axis(still, greedy, 1))),
         "greedy_stays": int(np.sum(greedy_after > success_reward)),
         "greedy_closer": int(np.sum(greedy_after >= now)),
+        "random_still": float(np.sum(np.mean(still, 1))),
         "random_stays": float(np.sum(np.mean(after > success_reward, 1))),
         "random_closer": float(np.sum(np.mean(after >= now[:, None], 1))),
     }
@@ -78,9 +109,10 @@ def compare_moves(prefs: np.ndarray, now: np.ndarray, after: np.ndarray,
 def pool_rows(rows: list[dict]) -> dict:
     """Shares of the inside states over the successful (``"succeeded"``) and the failed
     (``"failed"``) seeds of ``rows``: ``inside`` (a count), then ``hold_best_one_step``,
-    ``greedy_stays``, ``random_stays``, ``greedy_closer``, ``random_closer`` as fractions (None
-    where no state is inside)."""
-    keys = ("hold_best_one_step", "greedy_stays", "random_stays", "greedy_closer", "random_closer")
+    ``greedy_still``, ``random_still``, ``greedy_stays``, ``random_stays``, ``greedy_closer``,
+    ``random_closer`` as fractions (None where no state is inside)."""
+    keys = ("hold_best_one_step", "greedy_still", "random_still", "greedy_stays", "random_stays",
+            "greedy_closer", "random_closer")
     out = {}
     for name, ok in (("succeeded", True), ("failed", False)):
         group = [r for r in rows if (r["success_at"] is not None) == ok]
@@ -113,10 +145,6 @@ def greedy_at_goal(run_dir) -> list[dict]:
     holds = env.hold_actions
     template = stack_states([learner.init()] * cfg.run.seeds)
     ck = load_latest_checkpoint(run_dir, template, cfg.to_dict(), force=True)
-    actions = np.arange(len(env.increments))
-    # (n, N) angles -> (n, |A|) reward after each action, from the arm's own step
-    rewards_after = jax.vmap(lambda th: env.reward(
-        jax.vmap(lambda a: env.next_angles(th, a))(actions)))
     rows = []
     for k in range(cfg.run.seeds):
         s = jax.tree_util.tree_map(lambda x, k=k: x[k], ck.state)
@@ -127,8 +155,8 @@ def greedy_at_goal(run_dir) -> list[dict]:
         p = np.asarray(prefs(inside)) if len(inside) else np.zeros((0, len(env.action_codes)))
         row = {"seed": k, "success_at": ck.success_at[k], "stored": count}
         row.update(compare_hold(p, holds))
-        after = np.asarray(rewards_after(inside)) if len(inside) else np.zeros_like(p)
-        row.update(compare_moves(p, np.asarray(env.reward(inside)), after, env.success_reward))
+        after, still = one_step(env, inside) if len(inside) else (p, p > 0)
+        row.update(compare_moves(p, after, still, holds, env.success_reward))
         rows.append(row)
     return rows
 
@@ -144,13 +172,14 @@ def main(argv=None) -> int:
         def pct(v):
             return "-" if v is None else f"{v:.0%}"
 
-        print("| seeds | count | states inside | hold best in one step | greedy stays inside "
-              "(random action) | greedy not farther (random action) |")
-        print("| --- | --- | --- | --- | --- | --- |")
+        print("| seeds | count | states inside | hold best in one step | greedy leaves the arm "
+              "still (random action) | greedy stays inside (random action) | greedy not farther "
+              "(random action) |")
+        print("| --- | --- | --- | --- | --- | --- | --- |")
         for name, g in pool_rows(rows).items():
             print(f"| {name} | {g['seeds']} | {g['inside']} | {pct(g['hold_best_one_step'])} | "
-                  f"{pct(g['greedy_stays'])} ({pct(g['random_stays'])}) | "
-                  f"{pct(g['greedy_closer'])} ({pct(g['random_closer'])}) |")
+                  + " | ".join(f"{pct(g['greedy_' + k])} ({pct(g['random_' + k])})"
+                               for k in ("still", "stays", "closer")) + " |")
         return 0
     if args.run_dir is None:
         p.error("RUN_DIR or --pool is needed")
@@ -163,16 +192,16 @@ def main(argv=None) -> int:
         return 2
     print("| seed | success at | stored states | inside the success region | hold greedy "
           "| moves above hold, median | gap / spread, median | hold best in one step "
-          "| greedy stays inside (random action) | greedy not farther (random action) |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+          "| greedy leaves the arm still (random action) | greedy stays inside (random action) "
+          "| greedy not farther (random action) |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     def fmt(v):
         return "-" if v is None else (f"{v:.3g}" if isinstance(v, float) else str(v))
 
     for r in rows:
         cells = [fmt(r[k]) for k in ("seed", "success_at", "stored", "inside", "hold_greedy",
                                      "moves_above_hold", "gap_over_spread", "hold_best_one_step")]
-        cells += [f"{r[g]} ({r[b]:.0f})" for g, b in (("greedy_stays", "random_stays"),
-                                                       ("greedy_closer", "random_closer"))]
+        cells += [f"{r['greedy_' + k]} ({r['random_' + k]:.0f})" for k in ("still", "stays", "closer")]
         print("| " + " | ".join(cells) + " |")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2) + "\n")

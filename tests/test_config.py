@@ -26,13 +26,16 @@ def write(tmp_path, text, name="c.toml"):
 @pytest.mark.parametrize("configs", sorted((ROOT / "configs").glob("*.toml")), ids=lambda p: p.name)
 def test_shipped_configs_are_valid(configs):
     cfg = load_config(configs)
-    # the paper's settings (arm4 and arm20 use eta = 1e-3, measured and explained in their configs)
-    assert cfg.kdpp.gamma == 0.95 and cfg.kdpp.sigma == 0.01
+    # the paper's settings (arm4 and arm20 use eta = 1e-3, arm10_10x50 sigma = 0.001, measured and
+    # explained in their configs)
+    assert cfg.kdpp.gamma == 0.95
+    assert cfg.kdpp.sigma == (1e-3 if configs.name == "arm10_10x50.toml" else 0.01)
     assert cfg.kdpp.eta == (1e-3 if configs.name in ("arm4.toml", "arm20.toml") else 1e-4)
     assert cfg.kdpp.tol == 1e-4
-    if cfg.env_name == "arm":  # README, "Length scales": 1.5 rad where measured (4 and 10 DOF),
-        n = cfg.env["num_joints"]  # the first rule 0.75 sqrt(N) where not yet
+    if cfg.env_name == "arm":  # README, "Length scales": 1.5 rad where measured (4 and 10 DOF;
+        n = cfg.env["num_joints"]  # 1.2 at 10 x 50), the first rule 0.75 sqrt(N) where not yet
         expected = 1.5 if n in (4, 10) else 0.75 * n**0.5
+        expected = 1.2 if configs.name == "arm10_10x50.toml" else expected
         assert abs(cfg.kdpp.state_length_scale - expected) < 0.03 * n**0.5
 
 

@@ -127,7 +127,8 @@ def test_greedy_at_goal_reads_hold_from_a_checkpoint(tmp_path):
     assert minus["hold_greedy"] == 0 and minus["gap_over_spread"] == 1.0
     assert minus["moves_above_hold"] == len(env.increments) - 1
     # hold greedy: the next state is the state, inside and no farther
-    assert plus["greedy_stays"] == plus["greedy_closer"] == plus["inside"]
+    assert plus["greedy_still"] == plus["greedy_stays"] == plus["greedy_closer"] == plus["inside"]
+    assert plus["hold_best_one_step"] == minus["hold_best_one_step"] <= plus["inside"]
     assert main([str(run), "--json", str(tmp_path / "rows.json")]) == 0
     assert len(json.loads((tmp_path / "rows.json").read_text())) == 2
     assert main(["--pool", str(tmp_path / "rows.json")]) == 0
@@ -139,16 +140,54 @@ def test_compare_moves_counts_the_greedy_actions_effect():
     import numpy as np
     from greedy_at_goal import compare_moves
 
-    now = np.array([-0.5, -0.2, -0.9])
     after = np.array([[-0.5, -0.6, -2.0],   # greedy 1: inside, farther; hold best in one step
                       [-0.2, -1.5, -0.1],   # greedy 1: leaves (farther); action 2 beats hold
                       [-0.9, -0.95, -0.4]])  # greedy 2: inside, closer; action 2 beats hold
     prefs = np.array([[0.0, 1.0, 0.5], [0.0, 2.0, 1.0], [0.0, 0.1, 0.3]])
-    got = compare_moves(prefs, now, after, success_reward=-1.0)
-    assert got == {"hold_best_one_step": 1, "greedy_stays": 2, "greedy_closer": 1,
+    still = np.array([[True, True, False], [True, False, False], [True, False, False]])
+    got = compare_moves(prefs, after, still, np.array([0]), success_reward=-1.0)
+    assert got == {"hold_best_one_step": 1, "greedy_still": 1, "greedy_stays": 2,
+                   "greedy_closer": 1, "random_still": pytest.approx(2 / 3 + 1 / 3 + 1 / 3),
                    "random_stays": pytest.approx(2 / 3 + 2 / 3 + 1),
                    "random_closer": pytest.approx(1 / 3 + 2 / 3 + 2 / 3)}
-    assert compare_moves(prefs[:0], now[:0], after[:0], -1.0)["greedy_stays"] == 0
+    assert compare_moves(prefs[:0], after[:0], still[:0], np.array([0]), -1.0)["greedy_stays"] == 0
+
+
+def test_compare_moves_reads_the_reward_now_from_hold():
+    """A move that ties hold exactly leaves hold best in one step and counts as no farther; the
+    reward now is hold's own column, so a second hold index (the best of them) is used."""
+    sys.path.insert(0, str(ROOT / "scripts"))
+    import numpy as np
+    from greedy_at_goal import compare_moves
+
+    after = np.array([[-0.3, -0.3, -0.7, -0.3], [-0.31, -0.5, -0.3, -0.4]], np.float32)
+    prefs = np.array([[0.0, 1.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]])
+    got = compare_moves(prefs, after, after > 0, np.array([0, 3]), success_reward=-1.0)
+    # row 0: every action <= -0.3 = hold; row 1: action 2 (-0.3) beats the best hold (-0.31)
+    assert got["hold_best_one_step"] == 1
+    assert got["greedy_closer"] == 1          # row 0's greedy ties hold; row 1's is farther
+    assert got["random_closer"] == pytest.approx(3 / 4 + 2 / 4)
+
+
+def test_one_step_ties_hold_and_a_push_against_a_joint_limit():
+    """The arm's step in the rollouts' float32: from angles stored in float64 with a joint at
+    float32(-pi/2), hold and the push past the limit leave the angles unchanged and tie exactly
+    (a float64 step would clip to float64(-pi/2), 4e-8 rad away); the other moves do not."""
+    sys.path.insert(0, str(ROOT / "scripts"))
+    import numpy as np
+    from greedy_at_goal import one_step
+
+    from envs.arm import PlanarArm
+
+    env = PlanarArm(num_joints=3, action_set="single")
+    theta = np.array([[0.2625, np.float32(-np.pi / 2), 0.525], [0.1, 0.2, 0.3]], np.float64)
+    after, still = one_step(env, theta)
+    push = [a for a, inc in enumerate(np.asarray(env.increments)) if inc[1] < 0]
+    assert len(push) == 1 and after.shape == still.shape == (2, len(env.increments))
+    hold = int(env.hold_actions[0])
+    assert still[0, hold] and still[0, push[0]] and still[0].sum() == 2
+    assert after[0, push[0]] == after[0, hold]
+    assert still[1].sum() == 1 and still[1, hold]
 
 
 def test_pool_rows_weighs_seeds_by_their_inside_states():
@@ -157,7 +196,7 @@ def test_pool_rows_weighs_seeds_by_their_inside_states():
 
     def row(success_at, inside, stays):
         return {"success_at": success_at, "inside": inside, "hold_best_one_step": 0,
-                "greedy_stays": stays, "random_stays": inside / 2, "greedy_closer": 0,
+                "greedy_still": 0, "random_still": 0.0, "greedy_stays": stays, "random_stays": inside / 2, "greedy_closer": 0,
                 "random_closer": 0.0}
 
     got = pool_rows([row(3, 10, 9), row(5, 30, 3), row(None, 4, 1), row(None, 0, 0)])
