@@ -155,7 +155,10 @@ def greedy_at_goal(run_dir) -> list[dict]:
         p = np.asarray(prefs(inside)) if len(inside) else np.zeros((0, len(env.action_codes)))
         row = {"seed": k, "success_at": ck.success_at[k], "stored": count}
         row.update(compare_hold(p, holds))
-        after, still = one_step(env, inside) if len(inside) else (p, p > 0)
+        if len(inside):
+            after, still = one_step(env, inside)
+        else:  # compare_moves returns zeros for no rows
+            after, still = np.zeros_like(p), np.zeros(p.shape, bool)
         row.update(compare_moves(p, after, still, holds, env.success_reward))
         rows.append(row)
     return rows
@@ -201,7 +204,8 @@ def main(argv=None) -> int:
     for r in rows:
         cells = [fmt(r[k]) for k in ("seed", "success_at", "stored", "inside", "hold_greedy",
                                      "moves_above_hold", "gap_over_spread", "hold_best_one_step")]
-        cells += [f"{r['greedy_' + k]} ({r['random_' + k]:.0f})" for k in ("still", "stays", "closer")]
+        cells += [f"{r['greedy_' + k]} ({r['random_' + k]:.0f})"
+                  for k in ("still", "stays", "closer")]
         print("| " + " | ".join(cells) + " |")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2) + "\n")

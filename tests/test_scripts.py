@@ -196,7 +196,8 @@ def test_pool_rows_weighs_seeds_by_their_inside_states():
 
     def row(success_at, inside, stays):
         return {"success_at": success_at, "inside": inside, "hold_best_one_step": 0,
-                "greedy_still": 0, "random_still": 0.0, "greedy_stays": stays, "random_stays": inside / 2, "greedy_closer": 0,
+                "greedy_still": 0, "random_still": 0.0, "greedy_stays": stays,
+                "random_stays": inside / 2, "greedy_closer": 0,
                 "random_closer": 0.0}
 
     got = pool_rows([row(3, 10, 9), row(5, 30, 3), row(None, 4, 1), row(None, 0, 0)])
