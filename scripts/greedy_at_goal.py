@@ -87,11 +87,7 @@ def compare_moves(prefs: np.ndarray, after: np.ndarray, still: np.ndarray, holds
 
     The reward now is read from hold's columns of ``after`` rather than computed apart: the same
     batch gives the same rounding, so "no action beats hold" and "no farther" are exact (a reward
-    computed apart differs from hold's by up to ~1e-6 and breaks the ties)."""
-    if len(prefs) == 0:
-        return {"hold_best_one_step": 0, "greedy_still": 0, "greedy_stays": 0,
-                "greedy_closer": 0, "random_still": 0.0, "random_stays": 0.0,
-                "random_closer": 0.0}
+    computed apart differs from hold's by up to ~1e-6 and breaks the ties). No rows give zeros."""
     now = after[:, holds].max(1)
     greedy = prefs.argmax(1)[:, None]
     greedy_after = np.take_along_axis(after, greedy, 1)[:, 0]
@@ -152,13 +148,14 @@ def greedy_at_goal(run_dir) -> list[dict]:
         obs = s.samples.obs[:count]
         inside = obs[np.asarray(env.reward(obs)) > env.success_reward]
         prefs = learner.preferences_fn(s.dictionary, s.alpha, s.hyper.kernel)
-        p = np.asarray(prefs(inside)) if len(inside) else np.zeros((0, len(env.action_codes)))
+        if len(inside):
+            p = np.asarray(prefs(inside))
+            after, still = one_step(env, inside)
+        else:
+            p = np.zeros((0, len(env.action_codes)))
+            after, still = p, p.astype(bool)
         row = {"seed": k, "success_at": ck.success_at[k], "stored": count}
         row.update(compare_hold(p, holds))
-        if len(inside):
-            after, still = one_step(env, inside)
-        else:  # compare_moves returns zeros for no rows
-            after, still = np.zeros_like(p), np.zeros(p.shape, bool)
         row.update(compare_moves(p, after, still, holds, env.success_reward))
         rows.append(row)
     return rows
