@@ -29,6 +29,7 @@ from typing import Any
 from kdpp_jax.kernels import FLOAT32_ALGORITHMS, MATMUL_PRECISIONS
 from kdpp_jax.learner import LearnerConfig
 from kdpp_jax.linalg import CHOLESKY_FORMS, TRIANGULAR_SOLVES
+from kdpp_jax.rollout import EXPLORE_SCHEDULES
 
 
 class ConfigError(ValueError):
@@ -164,6 +165,8 @@ def _check_range(cfg: Config) -> None:
     need(k.sigma > 0.0, "kdpp.sigma", "must be > 0")
     need(0.0 < k.tol < 1.0, "kdpp.tol", "must lie in (0, 1) (the kernel has k(x, x) = 1)")
     need(k.eta_explore >= 0.0, "kdpp.eta_explore", "must be >= 0")
+    need(k.explore_schedule in EXPLORE_SCHEDULES, "kdpp.explore_schedule",
+         "must be one of " + ", ".join(map(repr, EXPLORE_SCHEDULES)))
     need(k.state_length_scale > 0.0, "kdpp.state_length_scale", "must be > 0")
     need(k.action_length_scale > 0.0, "kdpp.action_length_scale", "must be > 0")
     need(k.num_trajectories >= 1, "kdpp.num_trajectories", "must be >= 1")
@@ -201,6 +204,10 @@ def _check_range(cfg: Config) -> None:
         if getattr(r, key) != "xla" and a.name != "kdpp":
             raise ConfigError(f"run.{key} = {getattr(r, key)!r} applies to KDPP only "
                               f"(algo.name = {a.name!r})")
+    if k.explore_schedule != "constant" and a.name in ("lspi", "klspi"):
+        # their soft-max is on Q, whose scale does not grow with t as Psi's does
+        raise ConfigError(f"kdpp.explore_schedule = {k.explore_schedule!r} applies to the DPP "
+                          f"learners (KDPP, DPP) only (algo.name = {a.name!r})")
     if r.precision in FLOAT32_ALGORITHMS and r.x64:
         raise ConfigError(f"run.precision = {r.precision!r} is a float32 algorithm; set "
                           f"run.x64 = false to use it (float64 runs use 'highest')")

@@ -4,7 +4,8 @@
 pass of Algorithm 1 for iteration t = ``state.iteration``:
 
 1. lines 3-6: I rollouts of J steps with the uniform policy at t = 0, else the soft-max policy of
-   Eq. 20 with temperature ``eta_explore`` on the current preferences Psi_t;
+   Eq. 20 with temperature ``eta_explore`` on the current preferences Psi_t (divided by t with
+   ``explore_schedule = "per_update"``, :func:`kdpp_jax.rollout.exploration_temperature`);
 2. lines 7-15: the new samples are offered to the ALD dictionary in order (new entries get
    alpha = 0, so Psi_t is unchanged by growth);
 3. lines 16-20: DPP targets (Eq. 9) for every stored sample of every iteration l = 0..t, then the
@@ -50,7 +51,13 @@ from kdpp_jax.regression import (
     whitened_gram,
     zero_normal_equations,
 )
-from kdpp_jax.rollout import Transitions, greedy_test_rollout, rollout_from_keys, softmax_policy
+from kdpp_jax.rollout import (
+    Transitions,
+    exploration_temperature,
+    greedy_test_rollout,
+    rollout_from_keys,
+    softmax_policy,
+)
 from kdpp_jax.samples import SampleStore, append_samples, empty_store
 
 #: the mesh axis that samples and trajectories are split over (see :class:`Learner`)
@@ -98,6 +105,9 @@ class LearnerConfig:
     sweeps: int = 1
     chunk_size: int = 2048
     jitter: float = 1e-6
+    #: "constant" (Eq. 20) or "per_update" (eta_explore / t); see
+    #: :func:`kdpp_jax.rollout.exploration_temperature`
+    explore_schedule: str = "constant"
 
     @property
     def samples_per_iteration(self) -> int:
@@ -452,7 +462,7 @@ class Learner:
         d, alpha = state.dictionary, state.alpha
 
         # Lines 3-6: uniform at t = 0 (Psi_0 = 0 would give it too; explicit for clarity).
-        eta_b = jnp.where(state.iteration == 0, 0.0, h.eta_explore)
+        eta_b = exploration_temperature(h.eta_explore, state.iteration, c.explore_schedule)
         local = self.explore(d, alpha, params, eta_b, key)
         flat = self._gather(local)  # every sample of the iteration, in order
 

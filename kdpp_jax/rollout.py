@@ -59,6 +59,33 @@ def rollout_from_keys(env: Any, policy: Policy, keys: jax.Array, num_steps: int,
     return jax.vmap(one_trajectory)(keys)
 
 
+#: how Eq. 20's temperature follows the iteration t (:func:`exploration_temperature`)
+EXPLORE_SCHEDULES = ("constant", "per_update")
+
+
+def exploration_temperature(eta_explore, iteration, schedule: str = "constant"):
+    """The inverse temperature of Eq. 20's soft-max at iteration t = ``iteration``: 0 at t = 0
+    (the uniform policy of Algorithm 1 line 4), then
+
+    * ``"constant"``: ``eta_explore``, Eq. 20 as written;
+    * ``"per_update"``: ``eta_explore / t``. Psi_t has had t DPP updates, and its action gaps grow
+      by about the advantage with each (Psi_t ~ t A), so a constant temperature sharpens the
+      exploring soft-max as t grows until every exploring trajectory follows the greedy path.
+      Dividing by t keeps the logits on the advantage's scale: exploration stays at its t = 1
+      level.
+
+    Decision (README, "Exploration temperature"): the paper gives eta_explore as a constant and
+    no schedule; "constant" is the default."""
+    if schedule not in EXPLORE_SCHEDULES:
+        raise ValueError(f"unknown exploration schedule {schedule!r}; one of "
+                         f"{', '.join(map(repr, EXPLORE_SCHEDULES))}")
+    eta = jnp.asarray(eta_explore)
+    t = jnp.asarray(iteration)
+    if schedule == "per_update":
+        eta = eta / jnp.maximum(t, 1).astype(eta.dtype)
+    return jnp.where(t == 0, jnp.zeros_like(eta), eta)
+
+
 def softmax_policy(preferences_fn: Callable, eta) -> Policy:
     """Soft-max exploration policy of Eq. 20: P(a|s) proportional to exp(eta * Psi(s, a)).
 

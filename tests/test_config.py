@@ -57,6 +57,8 @@ def test_shipped_configs_are_valid(configs):
                                    "run.x64 = false"),
         ("run.triangular_solve='cublas'", "run.triangular_solve must be one of 'xla', 'blocked'"),
         ("run.cholesky='potrf'", "run.cholesky must be one of 'xla', 'blocked'"),
+        ("kdpp.explore_schedule='linear'", "kdpp.explore_schedule must be one of 'constant', "
+                                           "'per_update'"),
         ("env.num_jonts=3", "unknown key env.num_jonts for env 'arm' (did you mean 'num_joints'?)"),
         ("env.name='cartpole'", "env.name: unknown environment 'cartpole'"),
         ("envv.name='arm'", "unknown section [envv]"),
@@ -157,3 +159,14 @@ def test_blocked_solves_are_for_kdpp_only(tmp_path):
 
     learner = build_learner(cfg)
     assert (learner.solve, learner.factor) == ("blocked", "blocked")
+
+
+def test_explore_schedule_is_for_the_dpp_learners_only(tmp_path):
+    for algo in ("lspi", "klspi"):
+        with pytest.raises(ConfigError, match="applies to the DPP learners"):
+            load_config(write(tmp_path, TINY), ["kdpp.explore_schedule='per_update'",
+                                                f"algo.name='{algo}'"])
+    for algo in ("kdpp", "dpp"):
+        cfg = load_config(write(tmp_path, TINY), ["kdpp.explore_schedule='per_update'",
+                                                  f"algo.name='{algo}'"])
+        assert cfg.kdpp.explore_schedule == "per_update"

@@ -3,6 +3,7 @@ import pathlib
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from envs.arm import PlanarArm
 from kdpp_jax.learner import LearnerConfig, make_learner
@@ -191,3 +192,35 @@ def test_non_finite_targets_keep_the_last_good_alpha():
     assert int(state.samples.count) == 0 and int(state.dictionary.count) == 0  # nothing stored
     assert int(state.iteration) == 1
     assert bool(jnp.all(jnp.isfinite(state.dictionary.chol)))
+
+
+def test_exploration_temperature_schedules():
+    from kdpp_jax.rollout import exploration_temperature
+
+    got = [float(exploration_temperature(0.6, t)) for t in range(4)]
+    np.testing.assert_allclose(got, [0.0, 0.6, 0.6, 0.6], rtol=1e-6)
+    got = [float(exploration_temperature(0.6, t, "per_update")) for t in range(4)]
+    np.testing.assert_allclose(got, [0.0, 0.6, 0.3, 0.2], rtol=1e-6)
+    with pytest.raises(ValueError, match="unknown exploration schedule 'linear'"):
+        exploration_temperature(0.6, 1, "linear")
+
+
+def test_per_update_schedule_explores_as_eta_explore_over_t():
+    """The learner with ``explore_schedule = "per_update"`` draws, at t = 2, the samples that the
+    constant schedule draws with eta_explore / 2; with eta_explore itself they differ."""
+    cfg = dict(SMALL, eta_explore=0.8, max_iterations=3)
+    scheduled = make_learner(PlanarArm(3), LearnerConfig(**cfg, explore_schedule="per_update"))
+    constant = make_learner(PlanarArm(3), LearnerConfig(**cfg))
+    key = jax.random.PRNGKey(3)
+    runs = {}
+    for name, learner, halve in (("scheduled", scheduled, False), ("halved", constant, True),
+                                 ("constant", constant, False)):
+        state, step = learner.init(), jax.jit(learner.iteration)
+        for t in range(3):
+            if halve and t == 2:
+                state = state._replace(hyper=state.hyper._replace(
+                    eta_explore=state.hyper.eta_explore / 2))
+            state, _ = step(state, jax.random.fold_in(key, t))
+        runs[name] = np.asarray(state.samples.action[: int(state.samples.count)])
+    np.testing.assert_array_equal(runs["scheduled"], runs["halved"])
+    assert not np.array_equal(runs["scheduled"][-90:], runs["constant"][-90:])

@@ -206,3 +206,73 @@ def test_pool_rows_weighs_seeds_by_their_inside_states():
     assert got["succeeded"]["random_stays"] == pytest.approx(0.5)
     assert got["failed"]["seeds"] == 2 and got["failed"]["greedy_stays"] == pytest.approx(0.25)
     assert pool_rows([row(None, 0, 0)])["failed"]["greedy_stays"] is None
+
+
+def test_exploration_stats_windows_and_greedy_probability(tmp_path):
+    sys.path.insert(0, str(ROOT / "scripts"))
+    import numpy as np
+    from exploration_stats import greedy_probability, main, window_stats
+
+    rows = [{"seed": s, "iteration": t, "dictionary_added": 120 - 10 * t + s,
+             "explore_return": -110.0 if t < 10 else -101.0, "test_return": -100.0}
+            for s in range(2) for t in range(12)]
+    early, late = window_stats(rows, 1, 5), window_stats(rows, 10)
+    assert early["rows"] == 10 and early["added"] == 90.5  # t = 1..5: 110..70, seeds +0 / +1
+    assert late["rows"] == 4 and late["added"] == 15.5 and abs(late["gap"] - 0.01) < 1e-12
+    assert abs(early["gap"] - 0.1) < 1e-12
+    assert window_stats(rows, 20)["added"] is None
+    p, gap = greedy_probability(np.array([[0.0, 1.0, 3.0], [2.0, 2.0, -1.0]]), 1.0)
+    np.testing.assert_allclose(p, [np.exp(3) / (1 + np.exp(1) + np.exp(3)),
+                                   1 / (2 + np.exp(-3))])
+    np.testing.assert_allclose(gap, [2.0, 0.0])
+    run = tmp_path / "run"
+    assert main([str(run)]) == 2  # no metrics: a clear error
+    run.mkdir()
+    (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert main([str(run)]) == 0
+    assert main([str(run), "--early", "one"]) == 2
+
+
+def test_exploration_stats_reads_the_scheduled_temperature_from_a_checkpoint(tmp_path):
+    """One dictionary point at (s0, hold) with weight 1: Psi(s, a) = k_s(s, s0) k_a(a, hold), so
+    the greedy probability follows from the kernel in numpy; per_update divides eta_explore by t."""
+    sys.path.insert(0, str(ROOT / "scripts"))
+    import jax.numpy as jnp
+    import numpy as np
+    from exploration_stats import checkpoint_stats
+
+    from kdpp_jax.checkpoint import save_checkpoint
+    from kdpp_jax.config import load_config
+    from kdpp_jax.train import build_learner, stack_states
+
+    (tmp_path / "goal.toml").write_text(GOAL_TOML)
+    cfg = load_config(tmp_path / "goal.toml", ["kdpp.explore_schedule='per_update'",
+                                               "kdpp.eta_explore=8.0"])
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps(cfg.to_dict()))
+    learner = build_learner(cfg)
+    env = learner.env
+    obs = np.random.default_rng(1).uniform(-1.0, 1.0, (8, 3))
+    hold = int(env.hold_actions[0])
+    s = learner.init()
+    d = s.dictionary._replace(
+        states=s.dictionary.states.at[0].set(jnp.asarray(obs[0], s.dictionary.states.dtype)),
+        actions=s.dictionary.actions.at[0].set(env.action_codes[hold]),
+        count=jnp.asarray(1, s.dictionary.count.dtype))
+    samples = s.samples._replace(obs=s.samples.obs.at[:8].set(obs),
+                                 count=jnp.asarray(8, s.samples.count.dtype))
+    s = s._replace(dictionary=d, alpha=s.alpha.at[0].set(1.0), samples=samples,
+                   iteration=jnp.asarray(4, s.iteration.dtype))
+    save_checkpoint(run, stack_states([s, s]), 4, [None, 2], {}, cfg.to_dict())
+    rows = checkpoint_stats(run)
+    assert [r["iteration"] for r in rows] == [4, 4] and rows[1]["success_at"] == 2
+    assert abs(rows[0]["eta"] - 2.0) < 1e-6  # 8 / t
+    # the last iteration's samples: the 8 stored, as one iteration holds 2 x 4
+    ks = np.exp(-0.5 * np.sum((obs - obs[0]) ** 2, 1) / cfg.kdpp.state_length_scale ** 2)
+    codes = np.asarray(env.action_codes)
+    ka = np.exp(-0.5 * np.sum((codes - codes[hold]) ** 2, 1) / cfg.kdpp.action_length_scale ** 2)
+    psi = ks[:, None] * ka[None, :]
+    z = np.exp(2.0 * (psi - psi.max(1, keepdims=True)))
+    expect = np.median(z.max(1) / z.sum(1))
+    np.testing.assert_allclose(rows[0]["greedy_probability"], expect, rtol=1e-5)

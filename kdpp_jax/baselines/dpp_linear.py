@@ -58,7 +58,13 @@ from kdpp_jax.dpp import boltzmann_entropy, dpp_target, entropy_sample
 from kdpp_jax.kernels import HIGHEST
 from kdpp_jax.learner import Hyperparameters, LearnerConfig
 from kdpp_jax.regression import SolveInfo, cholesky_with_jitter
-from kdpp_jax.rollout import Transitions, greedy_test_rollout, rollout, softmax_policy
+from kdpp_jax.rollout import (
+    Transitions,
+    exploration_temperature,
+    greedy_test_rollout,
+    rollout,
+    softmax_policy,
+)
 from kdpp_jax.samples import SampleStore, append_samples, empty_store
 
 
@@ -96,12 +102,14 @@ def filled_chunks(store: SampleStore, chunk_size: int) -> jax.Array:
 
 
 def collect_samples(env, preferences_fn: Callable, key, iteration, eta_explore,
-                    num_trajectories: int, steps: int, dtype):
+                    num_trajectories: int, steps: int, dtype, schedule: str = "constant"):
     """Lines 3-6 of Algorithm 1 for any value function: uniform at t = 0, else the soft-max policy
-    of Eq. 20 with ``eta_explore``. The same calls as KDPP, so t = 0 gives KDPP's samples.
+    of Eq. 20 with ``eta_explore`` (following ``schedule``,
+    :func:`kdpp_jax.rollout.exploration_temperature`). The same calls as KDPP, so t = 0 gives
+    KDPP's samples.
 
     Returns ``(transitions (I, J, ...), flat transitions (I * J, ...) in dtype)``."""
-    eta_b = jnp.where(iteration == 0, 0.0, eta_explore)
+    eta_b = exploration_temperature(eta_explore, iteration, schedule)
     policy = softmax_policy(preferences_fn, eta_b)
     tr, _, _ = rollout(env, policy, key, num_trajectories, steps)
     flat = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), tr)
@@ -306,7 +314,8 @@ class DualGridLearner(BaselineLearner):
         c, h = self.config, state.hyper
         prefs = self.preferences_fn(state.samples, state.weights)
         tr, flat = collect_samples(self.env, prefs, key, state.iteration, h.eta_explore,
-                                   c.num_trajectories, c.steps_per_trajectory, self.dtype)
+                                   c.num_trajectories, c.steps_per_trajectory, self.dtype,
+                                   c.explore_schedule)
         samples, dropped = append_samples(state.samples, flat)
         return tr, flat, samples, dropped
 
