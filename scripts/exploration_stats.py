@@ -67,6 +67,8 @@ def checkpoint_stats(run_dir) -> list[dict]:
     from kdpp_jax.train import build_learner, stack_states
 
     run_dir = Path(run_dir)
+    if not (run_dir / "config.json").is_file():
+        raise ConfigError(f"{run_dir} has no config.json (not a kdpp-train run directory)")
     cfg = config_from_dict(json.loads((run_dir / "config.json").read_text()))
     if cfg.algo.name != "kdpp":
         raise ConfigError(f"algo.name = {cfg.algo.name!r}: --checkpoint reads KDPP checkpoints")
@@ -119,7 +121,14 @@ def main(argv=None) -> int:
         print(f"{run}: iterations {lo}-{hi}: {fmt(early)} ({early['rows']} seed-iterations); "
               f"from {args.late}: {fmt(late)} ({late['rows']})")
         if args.checkpoint:
-            for r in checkpoint_stats(run):
+            from kdpp_jax.config import ConfigError
+
+            try:
+                stats = checkpoint_stats(run)
+            except (ConfigError, FileNotFoundError) as e:
+                print(f"error: {e}", file=sys.stderr)
+                return 2
+            for r in stats:
                 print(f"  seed {r['seed']} (success at {r['success_at']}, t = {r['iteration']}, "
                       f"eta {r['eta']:.3g}): greedy probability {r['greedy_probability']:.2f}, "
                       f"best-second gap {r['top_gap']:.3g}")

@@ -231,6 +231,7 @@ def test_exploration_stats_windows_and_greedy_probability(tmp_path):
     (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     assert main([str(run)]) == 0
     assert main([str(run), "--early", "one"]) == 2
+    assert main([str(run), "--checkpoint"]) == 2  # no config.json: a clear error
 
 
 def test_exploration_stats_reads_the_scheduled_temperature_from_a_checkpoint(tmp_path):
