@@ -60,23 +60,11 @@ def greedy_probability(prefs: np.ndarray, eta: float) -> tuple[np.ndarray, np.nd
 def checkpoint_stats(run_dir) -> list[dict]:
     """Per seed of the newest checkpoint (module docstring)."""
     import jax
+    from greedy_at_goal import load_kdpp_checkpoint  # this script's directory
 
-    from kdpp_jax.checkpoint import list_checkpoints, load_latest_checkpoint
-    from kdpp_jax.config import ConfigError, config_from_dict
     from kdpp_jax.rollout import exploration_temperature
-    from kdpp_jax.train import build_learner, stack_states
 
-    run_dir = Path(run_dir)
-    if not (run_dir / "config.json").is_file():
-        raise ConfigError(f"{run_dir} has no config.json (not a kdpp-train run directory)")
-    cfg = config_from_dict(json.loads((run_dir / "config.json").read_text()))
-    if cfg.algo.name != "kdpp":
-        raise ConfigError(f"algo.name = {cfg.algo.name!r}: --checkpoint reads KDPP checkpoints")
-    if not list_checkpoints(run_dir):
-        raise ConfigError(f"{run_dir} has no checkpoint (kdpp-train --checkpoint-every > 0)")
-    learner = build_learner(cfg)
-    template = stack_states([learner.init()] * cfg.run.seeds)
-    ck = load_latest_checkpoint(run_dir, template, cfg.to_dict(), force=True)
+    cfg, learner, ck = load_kdpp_checkpoint(run_dir)
     per_iteration = cfg.kdpp.samples_per_iteration
     out = []
     for k in range(cfg.run.seeds):
@@ -125,7 +113,7 @@ def main(argv=None) -> int:
 
             try:
                 stats = checkpoint_stats(run)
-            except (ConfigError, FileNotFoundError) as e:
+            except ConfigError as e:
                 print(f"error: {e}", file=sys.stderr)
                 return 2
             for r in stats:

@@ -118,10 +118,10 @@ def pool_rows(rows: list[dict]) -> dict:
     return out
 
 
-def greedy_at_goal(run_dir) -> list[dict]:
-    """One row per seed of the newest checkpoint in ``run_dir`` (module docstring)."""
-    import jax
-
+def load_kdpp_checkpoint(run_dir):
+    """``(config, learner, checkpoint)`` of the newest checkpoint of a KDPP run directory, its
+    seeds stacked; raises ``ConfigError`` (one line) for a directory that is not one, has no
+    checkpoint, or ran another algorithm."""
     from kdpp_jax.checkpoint import list_checkpoints, load_latest_checkpoint
     from kdpp_jax.config import ConfigError, config_from_dict
     from kdpp_jax.train import build_learner, stack_states
@@ -135,12 +135,21 @@ def greedy_at_goal(run_dir) -> list[dict]:
     if cfg.algo.name != "kdpp":
         raise ConfigError(f"algo.name = {cfg.algo.name!r}: this reads KDPP checkpoints only")
     learner = build_learner(cfg)
+    template = stack_states([learner.init()] * cfg.run.seeds)
+    return cfg, learner, load_latest_checkpoint(run_dir, template, cfg.to_dict(), force=True)
+
+
+def greedy_at_goal(run_dir) -> list[dict]:
+    """One row per seed of the newest checkpoint in ``run_dir`` (module docstring)."""
+    import jax
+
+    from kdpp_jax.config import ConfigError
+
+    cfg, learner, ck = load_kdpp_checkpoint(run_dir)
     env = learner.env
     if not hasattr(env, "hold_actions"):
         raise ConfigError(f"env {cfg.env['name']!r} has no hold action (the arm has)")
     holds = env.hold_actions
-    template = stack_states([learner.init()] * cfg.run.seeds)
-    ck = load_latest_checkpoint(run_dir, template, cfg.to_dict(), force=True)
     rows = []
     for k in range(cfg.run.seeds):
         s = jax.tree_util.tree_map(lambda x, k=k: x[k], ck.state)

@@ -82,11 +82,27 @@ seeds = 2
 """
 
 
+def one_point_state(learner, obs, weight, **fields):
+    """A fresh learner state whose dictionary holds one point, (obs[0], hold), with dual weight
+    ``weight``, and whose sample store holds ``obs``; ``fields`` replace others (``iteration``)."""
+    import jax.numpy as jnp
+
+    s = learner.init()
+    hold = int(learner.env.hold_actions[0])
+    d = s.dictionary._replace(
+        states=s.dictionary.states.at[0].set(jnp.asarray(obs[0], s.dictionary.states.dtype)),
+        actions=s.dictionary.actions.at[0].set(learner.env.action_codes[hold]),
+        count=jnp.asarray(1, s.dictionary.count.dtype))
+    samples = s.samples._replace(obs=s.samples.obs.at[:len(obs)].set(obs),
+                                 count=jnp.asarray(len(obs), s.samples.count.dtype))
+    fields = {k: jnp.asarray(v, getattr(s, k).dtype) for k, v in fields.items()}
+    return s._replace(dictionary=d, alpha=s.alpha.at[0].set(weight), samples=samples, **fields)
+
+
 def test_greedy_at_goal_reads_hold_from_a_checkpoint(tmp_path):
     """One dictionary point at (s0, hold): weight +1 makes hold greedy at every state, -1 the worst
     action; the inside count is the numpy reward test on the stored states."""
     sys.path.insert(0, str(ROOT / "scripts"))
-    import jax.numpy as jnp
     import numpy as np
     from greedy_at_goal import greedy_at_goal, main
 
@@ -108,17 +124,7 @@ def test_greedy_at_goal_reads_hold_from_a_checkpoint(tmp_path):
     tip = np.stack([np.cos(angles).sum(1), np.sin(angles).sum(1)], 1) / 3
     inside = -1000 * np.sum((tip - [0.683, 0.0]) ** 2, 1) > -50.0
     assert 0 < inside.sum() < 16
-    hold = int(env.hold_actions[0])
-    states = []
-    for weight in (1.0, -1.0):
-        s = learner.init()
-        d = s.dictionary._replace(
-            states=s.dictionary.states.at[0].set(jnp.asarray(obs[0], s.dictionary.states.dtype)),
-            actions=s.dictionary.actions.at[0].set(env.action_codes[hold]),
-            count=jnp.asarray(1, s.dictionary.count.dtype))
-        samples = s.samples._replace(obs=s.samples.obs.at[:16].set(obs),
-                                     count=jnp.asarray(16, s.samples.count.dtype))
-        states.append(s._replace(dictionary=d, alpha=s.alpha.at[0].set(weight), samples=samples))
+    states = [one_point_state(learner, obs, weight) for weight in (1.0, -1.0)]
     save_checkpoint(run, stack_states(states), 1, [None, 1], {}, cfg.to_dict())
     plus, minus = greedy_at_goal(run)
     assert plus["inside"] == minus["inside"] == int(inside.sum())
@@ -238,7 +244,6 @@ def test_exploration_stats_reads_the_scheduled_temperature_from_a_checkpoint(tmp
     """One dictionary point at (s0, hold) with weight 1: Psi(s, a) = k_s(s, s0) k_a(a, hold), so
     the greedy probability follows from the kernel in numpy; per_update divides eta_explore by t."""
     sys.path.insert(0, str(ROOT / "scripts"))
-    import jax.numpy as jnp
     import numpy as np
     from exploration_stats import checkpoint_stats
 
@@ -256,15 +261,7 @@ def test_exploration_stats_reads_the_scheduled_temperature_from_a_checkpoint(tmp
     env = learner.env
     obs = np.random.default_rng(1).uniform(-1.0, 1.0, (8, 3))
     hold = int(env.hold_actions[0])
-    s = learner.init()
-    d = s.dictionary._replace(
-        states=s.dictionary.states.at[0].set(jnp.asarray(obs[0], s.dictionary.states.dtype)),
-        actions=s.dictionary.actions.at[0].set(env.action_codes[hold]),
-        count=jnp.asarray(1, s.dictionary.count.dtype))
-    samples = s.samples._replace(obs=s.samples.obs.at[:8].set(obs),
-                                 count=jnp.asarray(8, s.samples.count.dtype))
-    s = s._replace(dictionary=d, alpha=s.alpha.at[0].set(1.0), samples=samples,
-                   iteration=jnp.asarray(4, s.iteration.dtype))
+    s = one_point_state(learner, obs, 1.0, iteration=4)
     save_checkpoint(run, stack_states([s, s]), 4, [None, 2], {}, cfg.to_dict())
     rows = checkpoint_stats(run)
     assert [r["iteration"] for r in rows] == [4, 4] and rows[1]["success_at"] == 2
