@@ -24,6 +24,18 @@ Actions: each joint moves by +0.0875 rad, -0.0875 rad or holds (then clipped to 
   still never greedy at the stored states inside the success radius, so the configs keep one.
 * ``action_set="auto"`` (default): product for N <= 4, single otherwise, as in the paper.
 
+``task_space_weight`` (w, rad per metre; default 0, the paper's state): w > 0 appends the end
+effector's position times w to the observation, ``obs = [theta, w * p_end]`` (N + 2 numbers).
+The state kernel exp(-|d obs|^2 / (2 l_s^2)) is then the joint-space RBF times a task-space RBF
+of length l_s / w metres. Why: the reward depends on theta only through p_end, and at 20 DOF a
+joint-space kernel wide enough to generalise (l_s = 3.4 rad) cannot tell apart configurations
+whose end effectors lie centimetres apart, inside and outside the 3.2 cm success radius; the
+greedy policy's failure there (docs/results.md, "Tuning") is that lack of resolution near the
+target. The added term is a kernel choice, not a new signal: p_end is a fixed function of theta.
+Measured at 20 DOF (w = 34, l_s = 3.4: 0.1 m, about three success radii; docs/results.md,
+"Tuning"): the criterion met in 30 of 30 seeds over three sets against 11 of 30 with w = 0.
+``angles(obs)`` recovers theta from either observation.
+
 ``action_codes`` are what the kernel sees of an action (``increments`` are what the step does):
 
 * ``action_coding="signed"`` (default): the signed increments in units of the step, {-1, 0, 1}^N.
@@ -118,6 +130,7 @@ class PlanarArm(Environment):
         success_reward: float = -1.0,
         joint_limit: float = math.pi / 2,
         action_coding: str = "signed",
+        task_space_weight: float = 0.0,
     ):
         if num_joints < 1:
             raise ValueError(f"num_joints must be >= 1, got {num_joints}")
@@ -125,6 +138,8 @@ class PlanarArm(Environment):
             action_set = "product" if num_joints <= 4 else "single"
         if action_set == "product" and num_joints > 8:
             raise ValueError(f"action_set='product' with {num_joints} joints gives 3^{num_joints} actions")
+        if not (math.isfinite(task_space_weight) and task_space_weight >= 0.0):
+            raise ValueError(f"task_space_weight must be finite and >= 0, got {task_space_weight}")
         if len(target) != 2:
             raise ValueError(f"target must be a planar point (x, y), got {target!r}")
         self.num_joints = num_joints
@@ -138,9 +153,12 @@ class PlanarArm(Environment):
         self.action_codes = jnp.asarray(kernel_action_codes(increments, action_coding))
         self.action_coding = action_coding
         self.increments = jnp.asarray(increments)
-        self.observation_size = num_joints
-        self.observation_bounds = (np.full(num_joints, -self.joint_limit),
-                                   np.full(num_joints, self.joint_limit))
+        self.task_space_weight = float(task_space_weight)
+        low = np.full(num_joints, -self.joint_limit)
+        if self.task_space_weight > 0.0:  # the end effector lies in [-1, 1]^2 (links sum to 1 m)
+            low = np.concatenate([low, np.full(2, -self.task_space_weight)])
+        self.observation_size = low.shape[0]
+        self.observation_bounds = (low, -low)
 
     @property
     def hold_actions(self) -> np.ndarray:
@@ -151,9 +169,20 @@ class PlanarArm(Environment):
         d = end_effector(theta) - self.target
         return -self.reward_scale * jnp.sum(d * d, axis=-1)
 
+    def observation(self, theta: jax.Array) -> jax.Array:
+        """What the learner sees of ``theta`` ``(..., N)``: theta, or ``[theta, w * p_end]``."""
+        if self.task_space_weight == 0.0:
+            return theta
+        return jnp.concatenate([theta, self.task_space_weight * end_effector(theta)], -1)
+
+    def angles(self, obs: jax.Array) -> jax.Array:
+        """The joint angles ``(..., N)`` inside an observation (the inverse of ``observation``)."""
+        return obs[..., :self.num_joints]
+
     def _state(self, theta, reward) -> State:
         dist = jnp.linalg.norm(end_effector(theta) - self.target)
-        return State(obs=theta, reward=reward, pipeline_state=theta, metrics={"distance": dist})
+        return State(obs=self.observation(theta), reward=reward, pipeline_state=theta,
+                     metrics={"distance": dist})
 
     def reset(self, key: jax.Array) -> State:
         del key  # the paper starts every rollout at theta = 0

@@ -155,11 +155,11 @@ def greedy_at_goal(run_dir) -> list[dict]:
         s = jax.tree_util.tree_map(lambda x, k=k: x[k], ck.state)
         count = int(s.samples.count)
         obs = s.samples.obs[:count]
-        inside = obs[np.asarray(env.reward(obs)) > env.success_reward]
+        inside = obs[np.asarray(env.reward(env.angles(obs))) > env.success_reward]
         prefs = learner.preferences_fn(s.dictionary, s.alpha, s.hyper.kernel)
         if len(inside):
             p = np.asarray(prefs(inside))
-            after, still = one_step(env, inside)
+            after, still = one_step(env, env.angles(inside))
         else:
             p = np.zeros((0, len(env.action_codes)))
             after, still = p, p.astype(bool)

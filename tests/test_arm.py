@@ -122,3 +122,28 @@ def test_repeated_holds_share_one_transition_and_one_kernel_point():
     s = env.step(env.reset(jax.random.PRNGKey(0)), jnp.int32(2))  # joint 0 up
     for a in (1, 4, 7):
         np.testing.assert_array_equal(env.step(s, jnp.int32(a)).obs, s.obs)
+
+
+def test_task_space_observation(maybe_jit):
+    """task_space_weight w appends w * p_end; the kernel of that observation factorises into a
+    joint-space RBF and a task-space RBF of length l_s / w (envs/arm.py docstring)."""
+    w, ls = 20.0, 2.0
+    env, plain = PlanarArm(3, task_space_weight=w), PlanarArm(3)
+    s = maybe_jit(env.step)(env.reset(jax.random.PRNGKey(0)), jnp.int32(2))
+    s0 = plain.step(plain.reset(jax.random.PRNGKey(0)), jnp.int32(2))
+    assert env.observation_size == 5 and s.obs.shape == (5,)
+    np.testing.assert_array_equal(env.angles(s.obs), s0.obs)
+    np.testing.assert_allclose(s.obs[3:], w * np.asarray(end_effector(s0.obs)), rtol=1e-6)
+    np.testing.assert_array_equal(s.reward, s0.reward)  # the dynamics and reward are unchanged
+    low, high = env.observation_bounds
+    np.testing.assert_allclose(high, [math.pi / 2] * 3 + [w, w])
+    np.testing.assert_array_equal(low, -high)
+    th = jnp.array([[0.1, -0.3, 0.7], [0.5, 0.2, -0.4]])
+    o = env.observation(th)
+    dth, dp = th[0] - th[1], end_effector(th[0]) - end_effector(th[1])
+    k_obs = np.exp(-np.sum(np.square(o[0] - o[1])) / (2 * ls ** 2))
+    k_split = (np.exp(-np.sum(np.square(dth)) / (2 * ls ** 2))
+               * np.exp(-np.sum(np.square(dp)) / (2 * (ls / w) ** 2)))
+    np.testing.assert_allclose(k_obs, k_split, rtol=1e-5)  # float32
+    with pytest.raises(ValueError, match="task_space_weight"):
+        PlanarArm(3, task_space_weight=-1.0)

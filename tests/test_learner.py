@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from envs.arm import PlanarArm
+from envs.arm import PlanarArm, end_effector
 from kdpp_jax.learner import LearnerConfig, make_learner
 from kdpp_jax.samples import append_samples, empty_store
 from kdpp_jax.rollout import Transitions
@@ -51,6 +51,22 @@ def test_small_arm_improves():
         assert 0.0 <= float(m["policy_entropy"]) <= 1.0
     # t = 0's regression starts from Psi = 0; by the last iteration the soft-max is not uniform
     assert float(metrics[-1]["policy_entropy"]) < 1.0
+
+
+def test_learner_takes_the_task_space_observation():
+    """env.task_space_weight: the learner stores and grows its dictionary on the N + 2 numbers, and
+    every stored observation is [theta, w * p_end] of its own angles."""
+    w = 10.0
+    env = PlanarArm(3, task_space_weight=w)
+    state, metrics = run(make_learner(env, LearnerConfig(**SMALL)), 2)
+    n, m = int(state.samples.count), int(state.dictionary.count)
+    assert n == 180 and 0 < m and state.dictionary.states.shape[1] == 5
+    obs = np.asarray(state.samples.obs[:n])
+    np.testing.assert_allclose(obs[:, 3:], w * np.asarray(end_effector(obs[:, :3])), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(state.dictionary.states[:m, 3:]),
+                               w * np.asarray(end_effector(state.dictionary.states[:m, :3])),
+                               atol=1e-5)
+    assert all(bool(x["targets_finite"]) and bool(x["solve_ok"]) for x in metrics)
 
 
 def test_capacity_does_not_change_learning(x64):
