@@ -33,7 +33,8 @@ whose end effectors lie centimetres apart, inside and outside the 3.2 cm success
 greedy policy's failure there (docs/results.md, "Tuning") is that lack of resolution near the
 target. The added term is a kernel choice, not a new signal: p_end is a fixed function of theta.
 Measured at 20 DOF (w = 34, l_s = 3.4: 0.1 m, about three success radii; docs/results.md,
-"Tuning"): the criterion met in 30 of 30 seeds over three sets against 11 of 30 with w = 0.
+"Tuning"): the criterion met in 30 of 30 seeds over three sets against 11 of 30 with w = 0; at
+40 DOF (w = 47.4, l_s = 4.74, the same 0.1 m) 10 of 10 against 3 of 10.
 ``angles(obs)`` recovers theta from either observation.
 
 ``action_codes`` are what the kernel sees of an action (``increments`` are what the step does):
