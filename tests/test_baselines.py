@@ -25,6 +25,7 @@ from kdpp_jax.baselines.features import (
     explicit_grid_features,
     grid_gram,
     rbf_grid,
+    state_rbf_grid,
     store_state_kernel,
 )
 from kdpp_jax.baselines.lspi import (
@@ -107,6 +108,19 @@ def test_paper_feature_counts():
     learner = DppLinearLearner(PlanarArm(4), LearnerConfig(), AlgoConfig(name="dpp"))
     assert learner.feature_count == 531441 and learner.action_features == "grid"
     assert LspiLearner(PlanarArm(10), LearnerConfig(), AlgoConfig()).action_features == "onehot"
+
+
+def test_grid_covers_the_task_space_observation():
+    """With the arm's task_space_weight w the two task-space numbers join the grid like the angles:
+    9 centres each over [-w, w] (the end effector lies in [-1, 1]^2), the count 9^(N+2) x |A|."""
+    w = 34.0
+    env = PlanarArm(3, task_space_weight=w)
+    grid = state_rbf_grid(env, 9)
+    np.testing.assert_allclose(grid.centers[3], np.linspace(-w, w, 9), rtol=1e-6)
+    np.testing.assert_allclose(grid.centers[0], np.linspace(-np.pi / 2, np.pi / 2, 9), rtol=1e-6)
+    np.testing.assert_allclose(grid.width, [np.pi / 8] * 3 + [w / 4] * 2, rtol=1e-6)
+    learner = DppLinearLearner(env, LearnerConfig(), AlgoConfig(name="dpp"))
+    assert learner.feature_count == 9**5 * 3**3
 
 
 def test_missing_bounds_and_intractable_are_reported():

@@ -17,7 +17,9 @@ Conventions and decisions:
   the width h is the centre spacing (neighbouring bumps cross at exp(-1/8) ~= 0.88 of their peak,
   so the grid has no holes). State ranges come from ``env.observation_bounds`` (the arm's
   [-pi/2, pi/2] joint range); the action range is that of the action codes, {-1, 0, 1}: centres -1,
-  0, 1 and h = 1.
+  0, 1 and h = 1. With the arm's ``task_space_weight`` w the two task-space numbers w * p_end are
+  grid dimensions like the angles (9 centres over [-w, w]), so DPP and LSPI see the observation
+  that KDPP and KLSPI see; ``--set env.task_space_weight=0`` gives them the paper's joint angles.
 * **Action features.** ``"grid"``: the same tensor-product RBFs on the action codes (3 per action
   dimension), the paper's choice for the product action set (num_actions = 3^da). ``"onehot"``: one
   indicator feature per discrete action, k_a(a, a') = [a = a'], used for the arm's single-joint set
