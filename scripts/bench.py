@@ -16,6 +16,8 @@ Parts (all side by side on the same device, whose name heads the output):
 * ``update``: one whole KDPP learning update at hand size (DPP targets and normal equations over
   every stored sample, dictionary growth, the solve), in parts and whole, float64 and float32,
   with the float32 errors against float64.
+* ``klspi`` (not in the default set): KLSPI's LSTD-Q normal equations over every stored sample,
+  whitened each chunk (float32's order) against whitened once at the end (float64's), arm10-sized.
 * ``envs``: environment throughput (``scripts/bench_envs.py``).
 * ``e2e``: ``kdpp-train`` wall time per iteration and to success, one seed and 10 seeds.
 * ``seeds`` (not in the default set): 10 seeds in one program against one seed, every seed running
@@ -564,6 +566,66 @@ def bench_linalg(quick: bool, names=None) -> list[dict]:
 
 
 # ---------------------------------------------------------------------------------------------
+# KLSPI's LSTD-Q normal equations: the two orders of the whitening
+
+# (name, capacity C, dictionary points M, stored samples N): arm10's capacity and KLSPI's dictionary
+# size there, early and late in a 30-iteration run of 1000 samples per iteration
+KLSPI_SIZES = [("arm10 early", 3072, 800, 8192), ("arm10 late", 3072, 800, 24576)]
+QUICK_KLSPI_SIZES = [("small", 256, 100, 1024)]
+
+
+def bench_klspi(quick: bool) -> list[dict]:
+    """:func:`kdpp_jax.baselines.lspi.klspi_normal_equations` over a store of N samples, whitening
+    each chunk against whitening once at the end (float64's default), in float64 and float32, on
+    a dictionary of M random-walk states (10 joints, the arm's 21 single-joint actions) in a
+    capacity of C. Errors are against the float64 whiten-each-chunk result."""
+    import jax
+    import jax.numpy as jnp
+
+    from kdpp_jax.baselines.lspi import klspi_normal_equations
+    from kdpp_jax.dictionary import empty_dictionary, grow_dictionary
+    from kdpp_jax.kernels import KernelParams
+    from kdpp_jax.samples import SampleStore
+
+    ds, chunk = 10, 2048 if not quick else 256
+    codes64 = np.concatenate([np.zeros((1, ds)), np.eye(ds), -np.eye(ds)])
+    rows = []
+    for size, c, m, n in QUICK_KLSPI_SIZES if quick else KLSPI_SIZES:
+        rng = np.random.default_rng(0)
+        obs = np.cumsum(0.0875 * rng.integers(-1, 2, size=(n, ds)), axis=0) % np.pi - np.pi / 2
+        nxt = obs + 0.0875 * rng.integers(-1, 2, size=(n, ds))
+        act, rew = rng.integers(0, len(codes64), n), -rng.uniform(0, 50, n)
+        ref = None
+        for dtype in ("float64", "float32"):
+            dt = jnp.dtype(dtype)
+            params = KernelParams(jnp.asarray(1.5, dt), jnp.asarray(4.0, dt))
+            codes = jnp.asarray(codes64, dt)
+            store = SampleStore(jnp.asarray(obs, dt), jnp.asarray(act, jnp.int32),
+                                jnp.asarray(rew, dt), jnp.asarray(nxt, dt), jnp.int32(n))
+            d, _ = jax.jit(grow_dictionary)(
+                empty_dictionary(c, ds, ds, dt), store.obs[:m], codes[store.action[:m]],
+                jnp.ones(m, bool), params, jnp.asarray(1e-4, dt), jnp.asarray(1e-6, dt))
+            policy = lambda st: (jnp.abs(st[:, 0]) * 13).astype(jnp.int32)  # noqa: E731
+            for each in (True, False):
+                f = jax.jit(lambda d, st, each=each: klspi_normal_equations(
+                    d, st, codes, params, policy, 0.95, chunk, whiten_each_chunk=each)[0])
+                t, first = timeit(f, d, store, repeats=2 if quick else 3, budget_s=60.0)
+                eqs = f(d, store)
+                if ref is None:
+                    ref = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), eqs)
+                err = max(rel_err(eqs.gram, ref.gram), rel_err(eqs.rhs, ref.rhs))
+                flops = (n // chunk + (n % chunk > 0)) * 2 * c * c * chunk * (2 if each else 1)
+                flops += 0 if each else 2 * c ** 3
+                rows.append(dict(bench="klspi", size=size, capacity=c, m=int(d.count), n=n,
+                                 dtype=dtype, order="each chunk" if each else "once",
+                                 seconds=t, first_call_s=first, flops=float(flops),
+                                 tflops=flops / t / 1e12, rel_err_vs_float64=err))
+                print(f"  klspi {size:12s} {dtype} whiten {rows[-1]['order']:10s} "
+                      f"{t * 1e3:9.1f} ms err {err:.1e}", file=sys.stderr, flush=True)
+    return rows
+
+
+# ---------------------------------------------------------------------------------------------
 # the learner at scale: N = 1e6 stored samples, M = 2e4 dictionary points
 
 def scale_inputs(n, m, b, new_points, ds, da, num_actions, chunk, dtype, seed=0):
@@ -818,6 +880,15 @@ def print_tables(device, ceilings, rows):
             print(f"| {r['size']} | {r['capacity']} | {r['n']} | {r['batch']} | {r['op']} | "
                   f"{r['dtype']} | {r['precision']} | {r['seconds'] * 1e3:.3f} | "
                   f"{r['tflops']:.2f} | {err} |")
+    kl = [r for r in rows if r["bench"] == "klspi"]
+    if kl:
+        print("\nKLSPI's LSTD-Q normal equations over N stored samples (C x C, whitened each chunk or"
+              " once)\n\n| size | C | M | N | dtype | whiten | ms | TFLOP/s | error vs float64 "
+              "each chunk |\n|---|---|---|---|---|---|---|---|---|")
+        for r in kl:
+            print(f"| {r['size']} | {r['capacity']} | {r['m']} | {r['n']} | {r['dtype']} | "
+                  f"{r['order']} | {r['seconds'] * 1e3:.1f} | {r['tflops']:.3f} | "
+                  f"{r['rel_err_vs_float64']:.1e} |")
     sc = [r for r in rows if r["bench"] == "scale"]
     if sc:
         s = sc[0]
@@ -871,7 +942,8 @@ def main(argv=None) -> int:
                    help="an override for one e2e config, e.g. hand:kdpp.max_iterations=4")
     args = p.parse_args(argv)
     parts = set(args.parts.split(","))
-    unknown = parts - {"ceilings", "prefs", "update", "linalg", "scale", "envs", "e2e", "seeds"}
+    unknown = parts - {"ceilings", "prefs", "update", "linalg", "klspi", "scale", "envs", "e2e",
+                       "seeds"}
     if unknown:
         p.error(f"unknown parts {sorted(unknown)}")
 
@@ -895,6 +967,8 @@ def main(argv=None) -> int:
         rows += bench_update(args.quick)
     if "linalg" in parts:
         rows += bench_linalg(args.quick, args.sizes.split(",") if args.sizes else None)
+    if "klspi" in parts:
+        rows += bench_klspi(args.quick)
     if "scale" in parts:
         rows += bench_scale(args.quick)
     if "envs" in parts:

@@ -340,6 +340,43 @@ def test_klspi_at_gamma_zero_is_kdpp_regression(x64, rng):
     np.testing.assert_allclose(fit_klspi, fit_kdpp, rtol=1e-8, atol=1e-8)
 
 
+def test_klspi_normal_equations_both_orders_match_a_numpy_reference(x64, rng):
+    """Whitening once at the end (float64's order) and whitening each chunk give the same
+    P (P - gamma P'_pi)^T and P r as numpy on the explicit kernel matrices, over several chunks
+    and a partly filled last one; padded dictionary slots stay zero."""
+    from kdpp_jax.dictionary import dictionary_kernel
+
+    params, gamma = KernelParams(1.5, 3.0), 0.9
+    codes = jnp.asarray(PRODUCT_CODES)
+    obs, nxt = rng.uniform(-1, 1, size=(40, 2)), rng.uniform(-1, 1, size=(40, 2))
+    act, rew = rng.integers(0, 9, 40), rng.normal(size=40)
+    store = padded_store(obs, act, rew, nxt, 48)
+    policy = lambda st: (jnp.abs(st[:, 0]) * 8).astype(jnp.int32)  # noqa: E731
+
+    @jax.jit
+    def both(store):
+        d, _ = jit_grow(empty_dictionary(40, 2, 2, jnp.float64), store.obs[:40],
+                        codes[store.action[:40]], jnp.ones(40, bool), params, 1e-3, 1e-9)
+        out = [klspi_normal_equations(d, store, codes, params, policy, gamma, 16,
+                                      whiten_each_chunk=w)[0] for w in (None, True, False)]
+        k = dictionary_kernel(d, store.obs[:40], codes[store.action[:40]], params)
+        k_next = dictionary_kernel(d, store.next_obs[:40], codes[policy(store.next_obs[:40])],
+                                   params)
+        return d.count, d.chol, k, k_next, out
+
+    count, chol, k, k_next, (default, each, once) = both(store)
+    m = int(count)
+    assert 5 < m < 40
+    p = np.linalg.solve(np.asarray(chol), np.asarray(k).T)  # L^-1 K_MN
+    p_next = np.linalg.solve(np.asarray(chol), np.asarray(k_next).T)
+    gram_ref, rhs_ref = p @ (p - gamma * p_next).T, p @ rew
+    for eqs in (default, each, once):
+        np.testing.assert_allclose(eqs.gram, gram_ref, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(eqs.rhs, rhs_ref, rtol=1e-9, atol=1e-9)
+        np.testing.assert_array_equal(eqs.gram[m:], 0.0)
+    np.testing.assert_array_equal(default.gram, once.gram)  # float64 picks the whiten-once order
+
+
 # --- the learners end to end ---------------------------------------------------------------------
 
 TINY_KDPP = dict(num_trajectories=3, steps_per_trajectory=8, test_steps=8, max_iterations=2,

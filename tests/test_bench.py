@@ -222,3 +222,16 @@ def test_linalg_bench_rows(x64):
     for size, *_ in bench.QUICK_LINALG_SIZES:
         assert 0 < f32[size, "P P^T"] < 1e-5
         assert 0 < f32[size, "blocked solve"] < 10 * f32[size, "triangular solve"]
+
+
+def test_klspi_bench_rows(x64):
+    """Both orders in both dtypes; float64's agree to rounding, float32's errors are real."""
+    import bench
+
+    rows = bench.bench_klspi(quick=True)
+    got = {(r["dtype"], r["order"]): r for r in rows}
+    assert set(got) == {(d, o) for d in ("float64", "float32") for o in ("each chunk", "once")}
+    assert all(r["seconds"] > 0 and r["m"] > 10 and r["flops"] > 0 for r in rows)
+    assert got["float64", "each chunk"]["rel_err_vs_float64"] == 0.0  # the reference itself
+    assert got["float64", "once"]["rel_err_vs_float64"] < 1e-10
+    assert 0 < got["float32", "each chunk"]["rel_err_vs_float64"] < 1e-2

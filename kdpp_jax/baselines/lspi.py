@@ -252,19 +252,35 @@ def kernel_greedy_actions(d: Dictionary, w, action_codes, params: KernelParams,
 
 
 def klspi_normal_equations(d: Dictionary, store: SampleStore, action_codes, params: KernelParams,
-                           next_action_fn: Callable, gamma, chunk_size: int, precision=HIGHEST):
+                           next_action_fn: Callable, gamma, chunk_size: int, precision=HIGHEST,
+                           whiten_each_chunk: bool | None = None):
     """Whitened LSTD-Q equations ``P (P - gamma P'_pi)^T`` and ``P r``, accumulated over the chunks
     of the store that hold samples.
+
+    Two orders of the same products. ``whiten_each_chunk=False`` accumulates the unwhitened
+    ``K_MN (K_MN - gamma K'_pi)^T`` and ``K_MN r`` with matmuls alone and whitens once at the end,
+    ``L^-1 G L^-T``: half the FLOPs of whitening each chunk (two ``C x C`` by ``C x chunk``
+    triangular solves per chunk) and no triangular solve inside the loop. Its rounding error grows
+    with the conditioning of ``K_MM`` squared, so it is the float64 order; float32 whitens each
+    chunk (``True``), as KDPP's float32 path does. ``None`` (default) picks by the dictionary's
+    dtype.
 
     Args:
       d: the dictionary (its factor ``chol`` is L of K_MM, identity on padding).
       store: the padded sample store (capacity a multiple of ``chunk_size``).
       action_codes: ``(|A|, da)``; params: KDPP's kernel length scales.
       next_action_fn: ``states (n, ds) -> (n,)`` int32, the policy pi evaluated.
+      whiten_each_chunk: the order above; ``None``: ``True`` unless the dictionary is float64.
     Returns:
       :class:`LstdEquations` and whether every entry is finite.
     """
     num_chunks = filled_chunks(store, chunk_size)
+    cap, dtype = d.capacity, d.chol.dtype
+    if whiten_each_chunk is None:
+        whiten_each_chunk = dtype != jnp.float64
+    # each chunk's (C, c) factors: P and P - gamma P'_pi, or K_MN and K_MN - gamma K'_pi
+    to_basis = ((lambda k: solve_triangular(d.chol, k, lower=True)) if whiten_each_chunk
+                else (lambda k: k))
 
     def body(carry):
         i, gram, rhs = carry
@@ -274,15 +290,17 @@ def klspi_normal_equations(d: Dictionary, store: SampleStore, action_codes, para
                                                         precision), 0.0)  # (c, C)
         k_next = jnp.where(valid[:, None], dictionary_kernel(d, nxt, action_codes[pi_next], params,
                                                              precision), 0.0)
-        p = solve_triangular(d.chol, k.T, lower=True)  # (C, c)
-        p_next = solve_triangular(d.chol, k_next.T, lower=True)
+        p, p_next = to_basis(k.T), to_basis(k_next.T)  # (C, c)
         gram = gram + jnp.matmul(p, (p - gamma * p_next).T, precision=precision)
         rhs = rhs + jnp.matmul(p, jnp.where(valid, rew, 0.0), precision=precision)
         return i + 1, gram, rhs
 
-    cap, dtype = d.capacity, d.chol.dtype
     init = (jnp.zeros((), jnp.int32), jnp.zeros((cap, cap), dtype), jnp.zeros((cap,), dtype))
     _, gram, rhs = jax.lax.while_loop(lambda s: s[0] < num_chunks, body, init)
+    if not whiten_each_chunk:  # L^-1 G L^-T and L^-1 K_MN r
+        left = solve_triangular(d.chol, gram, lower=True)
+        gram = solve_triangular(d.chol, left.T, lower=True).T
+        rhs = solve_triangular(d.chol, rhs, lower=True)
     finite = jnp.all(jnp.isfinite(gram)) & jnp.all(jnp.isfinite(rhs))
     return LstdEquations(gram, rhs), finite
 
