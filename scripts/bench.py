@@ -570,15 +570,17 @@ def bench_linalg(quick: bool, names=None) -> list[dict]:
 
 # (name, capacity C, dictionary points M, stored samples N): arm10's capacity and KLSPI's dictionary
 # size there, early and late in a 30-iteration run of 1000 samples per iteration
-KLSPI_SIZES = [("arm10 early", 3072, 800, 8192), ("arm10 late", 3072, 800, 24576)]
+KLSPI_SIZES = [("arm10 first", 3072, 800, 2048), ("arm10 early", 3072, 800, 8192),
+               ("arm10 late", 3072, 800, 24576)]
 QUICK_KLSPI_SIZES = [("small", 256, 100, 1024)]
 
 
-def bench_klspi(quick: bool) -> list[dict]:
+def bench_klspi(quick: bool, names=None) -> list[dict]:
     """:func:`kdpp_jax.baselines.lspi.klspi_normal_equations` over a store of N samples, whitening
     each chunk against whitening once at the end (float64's default), in float64 and float32, on
     a dictionary of M random-walk states (10 joints, the arm's 21 single-joint actions) in a
-    capacity of C. Errors are against the float64 whiten-each-chunk result."""
+    capacity of C. Errors are against the float64 whiten-each-chunk result. ``names``: only the
+    sizes of these names (``--sizes``)."""
     import jax
     import jax.numpy as jnp
 
@@ -590,7 +592,10 @@ def bench_klspi(quick: bool) -> list[dict]:
     ds, chunk = 10, 2048 if not quick else 256
     codes64 = np.concatenate([np.zeros((1, ds)), np.eye(ds), -np.eye(ds)])
     rows = []
-    for size, c, m, n in QUICK_KLSPI_SIZES if quick else KLSPI_SIZES:
+    sizes = QUICK_KLSPI_SIZES if quick else KLSPI_SIZES
+    if names:
+        sizes = [v for v in KLSPI_SIZES + QUICK_KLSPI_SIZES if v[0] in names]
+    for size, c, m, n in sizes:
         rng = np.random.default_rng(0)
         obs = np.cumsum(0.0875 * rng.integers(-1, 2, size=(n, ds)), axis=0) % np.pi - np.pi / 2
         nxt = obs + 0.0875 * rng.integers(-1, 2, size=(n, ds))
@@ -931,8 +936,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="small sizes (CPU smoke run)")
     p.add_argument("--parts", default="ceilings,prefs,update,envs,e2e")
-    p.add_argument("--sizes", help="comma-separated names from SIZES and LINALG_SIZES (default: "
-                                   "all)")
+    p.add_argument("--sizes", help="comma-separated names from SIZES, LINALG_SIZES and "
+                                   "KLSPI_SIZES (default: all)")
     p.add_argument("--json", default=str(ROOT / "runs" / "bench" / "bench.json"))
     p.add_argument("--e2e-configs", default="configs/arm4.toml,configs/arm10.toml,configs/hand.toml")
     p.add_argument("--e2e-seeds", default="1,10")
@@ -968,7 +973,7 @@ def main(argv=None) -> int:
     if "linalg" in parts:
         rows += bench_linalg(args.quick, args.sizes.split(",") if args.sizes else None)
     if "klspi" in parts:
-        rows += bench_klspi(args.quick)
+        rows += bench_klspi(args.quick, args.sizes.split(",") if args.sizes else None)
     if "scale" in parts:
         rows += bench_scale(args.quick)
     if "envs" in parts:

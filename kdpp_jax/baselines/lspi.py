@@ -260,7 +260,8 @@ def klspi_normal_equations(d: Dictionary, store: SampleStore, action_codes, para
     Two orders of the same products. ``whiten_each_chunk=False`` accumulates the unwhitened
     ``K_MN (K_MN - gamma K'_pi)^T`` and ``K_MN r`` with matmuls alone and whitens once at the end,
     ``L^-1 G L^-T``: half the FLOPs of whitening each chunk (two ``C x C`` by ``C x chunk``
-    triangular solves per chunk) and no triangular solve inside the loop. Its rounding error grows
+    triangular solves per chunk) and no triangular solve inside the loop; the end's two ``C x C``
+    solves make it pay once N > C samples are stored (docs/performance.md). Its rounding error grows
     with the conditioning of ``K_MM`` squared, so it is the float64 order; float32 whitens each
     chunk (``True``), as KDPP's float32 path does. ``None`` (default) picks by the dictionary's
     dtype.
