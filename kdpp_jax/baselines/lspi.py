@@ -279,7 +279,7 @@ def klspi_normal_equations(d: Dictionary, store: SampleStore, action_codes, para
     cap, dtype = d.capacity, d.chol.dtype
     if whiten_each_chunk is None:
         whiten_each_chunk = dtype != jnp.float64
-    # each chunk's (C, c) factors: P and P - gamma P'_pi, or K_MN and K_MN - gamma K'_pi
+    # each chunk's (C, c) factors: P and P'_pi, or K_MN and K'_pi to be whitened at the end
     to_basis = ((lambda k: solve_triangular(d.chol, k, lower=True)) if whiten_each_chunk
                 else (lambda k: k))
 
