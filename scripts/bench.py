@@ -568,8 +568,8 @@ def bench_linalg(quick: bool, names=None) -> list[dict]:
 # ---------------------------------------------------------------------------------------------
 # KLSPI's LSTD-Q normal equations: the two orders of the whitening
 
-# (name, capacity C, dictionary points M, stored samples N): arm10's capacity and KLSPI's dictionary
-# size there, early and late in a 30-iteration run of 1000 samples per iteration
+# (name, capacity C, dictionary points M, stored samples N): about KLSPI's dictionary size at arm10,
+# early and late in a 30-iteration run of 1000 samples per iteration (arm10's capacity is 4096)
 KLSPI_SIZES = [("arm10 first", 3072, 800, 2048), ("arm10 early", 3072, 800, 8192),
                ("arm10 late", 3072, 800, 24576)]
 QUICK_KLSPI_SIZES = [("small", 256, 100, 1024)]
