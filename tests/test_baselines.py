@@ -18,7 +18,13 @@ from kdpp_jax.baselines import (
     grid_feature_count,
     make_baseline,
 )
-from kdpp_jax.baselines.dpp_linear import dpp_dual_system, dual_kernel_matvec, ridge_dual_solve
+from kdpp_jax.baselines.dpp_linear import (
+    dpp_dual_system,
+    dual_kernel_matvec,
+    leading_block_sizes,
+    ridge_dual_solve,
+    solve_leading_block,
+)
 from kdpp_jax.baselines.features import (
     action_rbf_grid,
     action_table_gram,
@@ -180,6 +186,55 @@ def test_dual_dpp_ridge_equals_primal_ridge(x64, rng):
                  * table[probe_a][:, store.action[:n]]) @ c[:n]
     np.testing.assert_allclose(dual_pred, phi(probe_s, probe_a) @ theta, rtol=1e-7, atol=1e-8)
     np.testing.assert_allclose(fitted[:n], big_phi @ theta, rtol=1e-7, atol=1e-8)
+
+
+def test_leading_block_sizes():
+    assert leading_block_sizes(64, 32, 8) == (32, 64)
+    assert leading_block_sizes(30720, 1024, 8) == (4096, 8192, 12288, 15360, 19456, 23552,
+                                                   27648, 30720)
+    assert leading_block_sizes(256, 32, 1) == (256,)
+    with pytest.raises(ValueError, match="multiple"):
+        leading_block_sizes(100, 32, 4)
+    with pytest.raises(ValueError, match=">= 1"):
+        leading_block_sizes(64, 32, 0)
+
+
+def padded_system(rng, count, capacity, symmetric):
+    """A well-conditioned system on the first ``count`` rows and columns, the identity past them,
+    and a right-hand side that is 0 there: what the dual learners solve."""
+    a = rng.normal(size=(count, count))
+    block = a @ a.T / count + np.eye(count) if symmetric else np.eye(count) + 0.3 * a / count**0.5
+    system = np.eye(capacity)
+    system[:count, :count] = block
+    rhs = np.zeros(capacity)
+    rhs[:count] = rng.normal(size=count)
+    return system, rhs
+
+
+@pytest.mark.parametrize("symmetric", [True, False])
+def test_solve_on_the_leading_block_equals_the_whole_solve(x64, rng, symmetric):
+    """Every count, each seed under lax.map with its own count: the solution equals the solve of
+    the whole padded system and the branch that ran is the smallest block holding the count."""
+    capacity, sizes = 48, leading_block_sizes(48, 8, 4)  # (16, 24, 40, 48)
+    assert sizes == (16, 24, 40, 48)
+
+    def solve(system, rhs):
+        x = (ridge_dual_solve(system, rhs)[0] if symmetric else lstdq_dual_solve(system, rhs))
+        return x, jnp.int32(system.shape[0])  # aux: the block size this branch solved
+
+    counts = [1, 16, 17, 24, 25, 39, 40, 41, 48]
+    problems = [padded_system(rng, c, capacity, symmetric) for c in counts]
+    systems = jnp.asarray(np.stack([p[0] for p in problems]))
+    rhss = jnp.asarray(np.stack([p[1] for p in problems]))
+    run = jax.jit(lambda s, r, c: jax.lax.map(
+        lambda x: solve_leading_block(solve, *x, sizes), (s, r, c)))
+    xs, used = run(systems, rhss, jnp.asarray(counts, jnp.int32))
+    for (system, rhs), c, x, k in zip(problems, counts, np.asarray(xs), np.asarray(used)):
+        assert k == min(s for s in sizes if s >= c)
+        np.testing.assert_allclose(x, np.linalg.solve(system, rhs), rtol=1e-10, atol=1e-12)
+        assert np.all(x[c:] == 0.0)
+    with pytest.raises(ValueError, match="end at the capacity"):
+        solve_leading_block(solve, systems[0], rhss[0], jnp.int32(3), (16, 24))
 
 
 def test_dual_lstdq_equals_primal_lstdq(x64, rng):
@@ -444,6 +499,26 @@ def test_baseline_learners_end_to_end(name, baseline_runs, kdpp_first_iteration)
     np.testing.assert_allclose(metrics[0]["explore_return"], kdpp_metrics["explore_return"])
     if name == "dpp":  # the ridge fit to its own targets is close (sigma = 0.01)
         assert float(metrics[-1]["fit_residual"]) < 0.05
+
+
+def test_dual_learners_equal_with_and_without_the_leading_block(baseline_runs):
+    """DPP and LSPI with the default block sizes (their first iteration solves 32 of 64 rows)
+    against the whole capacity every time: the same weights, the same metrics."""
+    whole = AlgoConfig(policy_iterations=2, dual_block_sizes=1)
+    with enable_x64():
+        for name in ("dpp", "lspi"):
+            learner, states, metrics = baseline_runs[name]
+            assert learner.block_sizes == (32, 64)
+            other = make_baseline(name, PlanarArm(2), LearnerConfig(**TINY_KDPP), whole,
+                                  dtype=jnp.float64)
+            assert other.block_sizes == (64,)
+            step, state = jax.jit(other.iteration), other.init()
+            for t in range(2):
+                state, m = step(state, train_keys(2, t)[0])
+                np.testing.assert_allclose(state.weights, states[t].weights, rtol=1e-8,
+                                           atol=1e-10 * np.abs(states[t].weights).max())
+                for key in ("test_return", "fit_residual", "final_reward"):
+                    np.testing.assert_allclose(m[key], metrics[t][key], rtol=1e-7, atol=1e-10)
 
 
 def test_dpp_fault_keeps_the_whole_previous_state(x64):

@@ -217,6 +217,54 @@ def ridge_dual_solve(system, y) -> tuple[jax.Array, SolveInfo]:
     return cho_solve((chol, True), y), info
 
 
+def leading_block_sizes(capacity: int, chunk_size: int, num_sizes: int) -> tuple[int, ...]:
+    """Static sizes ``k_1 < ... < k_B = capacity`` (whole chunks) of the leading block that a dual
+    solve runs on, about ``capacity / num_sizes`` apart; ``num_sizes = 1`` gives ``(capacity,)``.
+
+    The store fills from row 0, so with T iterations of equal batches iteration t needs only the
+    leading ``t / T`` of the capacity; an O(N^3) solve over that block instead of the whole
+    capacity costs about ``sum_t (t / T)^3 ~ T / 4`` full solves over a run instead of T."""
+    if capacity % chunk_size:
+        raise ValueError(f"capacity {capacity} is not a multiple of chunk_size {chunk_size}")
+    if num_sizes < 1:
+        raise ValueError(f"num_sizes must be >= 1, got {num_sizes}")
+    chunks = capacity // chunk_size
+    steps = {-(-chunks * j // num_sizes) for j in range(1, num_sizes + 1)}
+    return tuple(sorted(chunk_size * max(1, s) for s in steps))
+
+
+def solve_leading_block(solve: Callable, system, rhs, count, sizes: tuple[int, ...]):
+    """``solve`` on the smallest leading ``k x k`` block of ``system`` (``k`` in ``sizes``) that
+    holds the ``count`` stored samples; the solution is padded back to the capacity with zeros.
+
+    Exact: the rows and columns at and past ``count`` are the identity with right-hand side 0,
+    so they decouple from the stored ones and their solution is 0 in any block that contains
+    them. ``solve(system, rhs) -> (x, aux)``, with ``aux``'s shapes independent of the size.
+    ``jax.lax.switch`` runs one branch when ``count`` is not batched (seeds under ``lax.map``,
+    as the dual learners run them); under ``vmap`` it would run every size, so correct but not
+    cheaper. A jitter escalation inside ``solve`` scales by the block's mean diagonal, which
+    counts the padding's ones within ``k`` (only a solve that needs jitter sees the difference).
+    """
+    n = system.shape[0]
+    if not sizes or sizes[-1] != n or list(sizes) != sorted(set(sizes)):
+        raise ValueError(f"sizes {sizes} must increase strictly and end at the capacity {n}")
+
+    def branch(k):
+        def run(operands):
+            s, r = operands
+            if k == n:
+                return solve(s, r)
+            x, aux = solve(s[:k, :k], r[:k])
+            return jnp.pad(x, (0, n - k)), aux
+        return run
+
+    if len(sizes) == 1:
+        return solve(system, rhs)
+    index = jnp.searchsorted(jnp.asarray(sizes, jnp.int32), count.astype(jnp.int32), side="left")
+    return jax.lax.switch(jnp.minimum(index, len(sizes) - 1), [branch(k) for k in sizes],
+                          (system, rhs))
+
+
 def dual_kernel_matvec(store: SampleStore, c, state_kernel: Callable, action_table, chunk_size: int,
                        precision=HIGHEST) -> jax.Array:
     """``K c`` on the stored samples (the fitted values), 0 on padding, ``(N,)``; K is rebuilt
@@ -286,6 +334,9 @@ class DualGridLearner(BaselineLearner):
             self.dtype.itemsize, algo.max_dual_gb)
         self.action_table = action_table_gram(self.action_codes, self.action_features,
                                               self.action_grid, precision)  # (A, A)
+        #: static sizes of the leading block each dual solve runs on (:func:`leading_block_sizes`)
+        self.block_sizes = leading_block_sizes(config.store_capacity, config.chunk_size,
+                                               algo.dual_block_sizes)
 
     def init(self, **hyper_overrides) -> DualState:
         """The state before iteration 0; keyword arguments override hyperparameters."""
@@ -342,7 +393,8 @@ class DppLinearLearner(DualGridLearner):
             weights, finite, ok, _, _, _ = carry
             system, y, finite_i = dpp_dual_system(samples, weights, kernel, self.action_table,
                                                   h.gamma, h.eta, h.sigma, c.chunk_size, prec)
-            new_weights, info = ridge_dual_solve(system, y)
+            new_weights, info = solve_leading_block(ridge_dual_solve, system, y, samples.count,
+                                                    self.block_sizes)
             good = finite_i & info.ok & jnp.all(jnp.isfinite(new_weights))
             fitted = dual_kernel_matvec(samples, new_weights, kernel, self.action_table,
                                         c.chunk_size, prec)

@@ -70,6 +70,7 @@ from kdpp_jax.baselines.dpp_linear import (
     iteration_metrics,
     keep_state_on_fault,
     samples_finite,
+    solve_leading_block,
     store_chunk,
 )
 from kdpp_jax.baselines.features import dual_action_weights, dual_preferences
@@ -138,18 +139,25 @@ def lstdq_dual_solve(system, rhs) -> jax.Array:
 
 
 def lspi_dual_policy_iteration(store: SampleStore, c, state_kernel: Callable, action_table, gamma,
-                               ridge, iterations: int, chunk_size: int, precision=HIGHEST):
+                               ridge, iterations: int, chunk_size: int, precision=HIGHEST,
+                               block_sizes: tuple[int, ...] | None = None):
     """``iterations`` rounds of: pi = greedy w.r.t. Q_c, c = dual LSTD-Q of pi.
 
     A non-finite solution stops the update (c stays at the last finite one). Returns
-    ``(c, all solutions finite, all systems finite)``."""
+    ``(c, all solutions finite, all systems finite)``. ``block_sizes``: the static sizes of the
+    leading block the LU solve runs on (:func:`~kdpp_jax.baselines.dpp_linear.solve_leading_block`;
+    default: the whole capacity)."""
+    sizes = (store.capacity,) if block_sizes is None else tuple(block_sizes)
+
+    def solve(system, rhs):
+        return lstdq_dual_solve(system, rhs), ()
 
     def one_round(_, carry):
         c, ok, system_ok = carry
         pi = dual_greedy_actions(state_kernel, store, c, action_table, precision)
         system, rhs, finite = lstdq_dual_system(store, state_kernel, action_table, pi, gamma, ridge,
                                                 chunk_size, precision)
-        new_c = lstdq_dual_solve(system, rhs)
+        new_c, _ = solve_leading_block(solve, system, rhs, store.count, sizes)
         good = finite & jnp.all(jnp.isfinite(new_c))
         return jnp.where(good, new_c, c), ok & jnp.all(jnp.isfinite(new_c)), system_ok & finite
 
@@ -204,7 +212,7 @@ class LspiLearner(DualGridLearner):
         kernel = self.state_kernel(samples)
         weights, solution_ok, system_ok = lspi_dual_policy_iteration(
             samples, state.weights, kernel, self.action_table, h.gamma, self.algo.ridge,
-            self.algo.policy_iterations, c.chunk_size, prec)
+            self.algo.policy_iterations, c.chunk_size, prec, self.block_sizes)
         target_sq, residual_sq = dual_bellman_residual(samples, weights, kernel, self.action_table,
                                                        h.gamma, c.chunk_size, prec)
         test, test_metrics, final = greedy_test_rollout(
