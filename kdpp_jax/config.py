@@ -83,9 +83,10 @@ class AlgoConfig:
     #: DPP/LSPI: the largest estimated peak memory of the N x N dual system, in 10^9 bytes; above
     #: it the run is reported intractable instead of started
     max_dual_gb: float = 40.0
-    #: DPP/LSPI: how many leading-block sizes (whole chunks, up to the store capacity) the N x N
-    #: dual solve picks from, the smallest holding every stored sample; 1: always the capacity
-    dual_block_sizes: int = 8
+    #: DPP/LSPI/KLSPI: how many leading-block sizes (up to the capacity) the N x N dual solve
+    #: (DPP, LSPI) or KLSPI's fit on the dictionary picks from, the smallest that holds every
+    #: stored sample or dictionary point; 1: always the whole capacity
+    num_block_sizes: int = 8
 
 
 @dataclasses.dataclass(frozen=True)
@@ -224,7 +225,7 @@ def _check_range(cfg: Config) -> None:
     need(1 <= a.policy_iterations <= 1000, "algo.policy_iterations", "must lie in [1, 1000]")
     need(a.ridge > 0.0, "algo.ridge", "must be > 0")
     need(a.max_dual_gb > 0.0, "algo.max_dual_gb", "must be > 0")
-    need(a.dual_block_sizes >= 1, "algo.dual_block_sizes", "must be >= 1")
+    need(a.num_block_sizes >= 1, "algo.num_block_sizes", "must be >= 1")
 
 
 def _check_env(env: dict) -> dict:

@@ -501,24 +501,28 @@ def test_baseline_learners_end_to_end(name, baseline_runs, kdpp_first_iteration)
         assert float(metrics[-1]["fit_residual"]) < 0.05
 
 
-def test_dual_learners_equal_with_and_without_the_leading_block(baseline_runs):
-    """DPP and LSPI with the default block sizes (their first iteration solves 32 of 64 rows)
-    against the whole capacity every time: the same weights, the same metrics."""
-    whole = AlgoConfig(policy_iterations=2, dual_block_sizes=1)
+@pytest.mark.parametrize("name", ["dpp", "lspi", "klspi"])
+def test_learners_equal_with_and_without_the_leading_block(baseline_runs, name):
+    """DPP and LSPI with the default block sizes (their first iteration solves 32 of 64 rows),
+    KLSPI where seeds are mapped (its first fit uses 32 of 64 dictionary slots), against the
+    whole capacity every time: the same weights, the same metrics."""
+    whole = AlgoConfig(policy_iterations=2, num_block_sizes=1)
+    learner, states, metrics = baseline_runs[name]
+    blocks = name != "klspi" or learner.seed_batching == "map"
+    assert learner.block_sizes == ((32, 64) if blocks else (64,))
     with enable_x64():
-        for name in ("dpp", "lspi"):
-            learner, states, metrics = baseline_runs[name]
-            assert learner.block_sizes == (32, 64)
-            other = make_baseline(name, PlanarArm(2), LearnerConfig(**TINY_KDPP), whole,
-                                  dtype=jnp.float64)
-            assert other.block_sizes == (64,)
-            step, state = jax.jit(other.iteration), other.init()
-            for t in range(2):
-                state, m = step(state, train_keys(2, t)[0])
-                np.testing.assert_allclose(state.weights, states[t].weights, rtol=1e-8,
-                                           atol=1e-10 * np.abs(states[t].weights).max())
-                for key in ("test_return", "fit_residual", "final_reward"):
-                    np.testing.assert_allclose(m[key], metrics[t][key], rtol=1e-7, atol=1e-10)
+        other = make_baseline(name, PlanarArm(2), LearnerConfig(**TINY_KDPP), whole,
+                              dtype=jnp.float64)
+        assert other.block_sizes == (64,)
+        step, state = jax.jit(other.iteration), other.init()
+        for t in range(2):
+            state, m = step(state, train_keys(2, t)[0])
+            if name == "klspi":  # the blocked learner fitted on the first 32 slots only
+                assert 0 < int(m["dictionary_size"]) <= 32
+            np.testing.assert_allclose(state.weights, states[t].weights, rtol=1e-8,
+                                       atol=1e-10 * np.abs(states[t].weights).max())
+            for key in ("test_return", "fit_residual", "final_reward"):
+                np.testing.assert_allclose(m[key], metrics[t][key], rtol=1e-7, atol=1e-10)
 
 
 def test_dpp_fault_keeps_the_whole_previous_state(x64):

@@ -36,6 +36,7 @@ one after another inside one program (``jax.lax.map``), never vmapped side by si
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -217,52 +218,59 @@ def ridge_dual_solve(system, y) -> tuple[jax.Array, SolveInfo]:
     return cho_solve((chol, True), y), info
 
 
-def leading_block_sizes(capacity: int, chunk_size: int, num_sizes: int) -> tuple[int, ...]:
-    """Static sizes ``k_1 < ... < k_B = capacity`` (whole chunks) of the leading block that a dual
-    solve runs on, about ``capacity / num_sizes`` apart; ``num_sizes = 1`` gives ``(capacity,)``.
+def leading_block_sizes(capacity: int, unit: int, num_sizes: int) -> tuple[int, ...]:
+    """Static sizes ``k_1 < ... < k_B = capacity`` (multiples of ``unit``: whole chunks of the
+    store, say) of the leading block that a solve runs on, about ``capacity / num_sizes`` apart;
+    ``num_sizes = 1`` gives ``(capacity,)``.
 
     The store fills from row 0, so with T iterations of equal batches iteration t needs only the
     leading ``t / T`` of the capacity; an O(N^3) solve over that block instead of the whole
     capacity costs about ``sum_t (t / T)^3 ~ T / 4`` full solves over a run instead of T."""
-    if capacity % chunk_size:
-        raise ValueError(f"capacity {capacity} is not a multiple of chunk_size {chunk_size}")
+    if capacity % unit:
+        raise ValueError(f"capacity {capacity} is not a multiple of {unit}")
     if num_sizes < 1:
         raise ValueError(f"num_sizes must be >= 1, got {num_sizes}")
-    chunks = capacity // chunk_size
-    steps = {-(-chunks * j // num_sizes) for j in range(1, num_sizes + 1)}
-    return tuple(sorted(chunk_size * max(1, s) for s in steps))
+    units = capacity // unit
+    steps = {-(-units * j // num_sizes) for j in range(1, num_sizes + 1)}
+    return tuple(sorted(unit * max(1, s) for s in steps))
+
+
+def on_leading_block(run_at: Callable, count, sizes: tuple[int, ...]):
+    """``run_at(k)`` for the smallest ``k`` in ``sizes`` with ``k >= count``.
+
+    ``jax.lax.switch`` over the static sizes: it runs one branch when ``count`` is not batched
+    (seeds under ``lax.map``, as the dual learners run them); under ``vmap`` it would run every
+    size, so correct but not cheaper. Every branch must return the same shapes."""
+    if not sizes or list(sizes) != sorted(set(sizes)):
+        raise ValueError(f"sizes {sizes} must increase strictly")
+    if len(sizes) == 1:
+        return run_at(sizes[0])
+    index = jnp.searchsorted(jnp.asarray(sizes, jnp.int32), count.astype(jnp.int32), side="left")
+    return jax.lax.switch(jnp.minimum(index, len(sizes) - 1),
+                          [functools.partial(run_at, k) for k in sizes])
 
 
 def solve_leading_block(solve: Callable, system, rhs, count, sizes: tuple[int, ...]):
     """``solve`` on the smallest leading ``k x k`` block of ``system`` (``k`` in ``sizes``) that
-    holds the ``count`` stored samples; the solution is padded back to the capacity with zeros.
+    holds the ``count`` stored samples; the solution is padded back to the capacity with zeros
+    (:func:`on_leading_block`).
 
     Exact: the rows and columns at and past ``count`` are the identity with right-hand side 0,
     so they decouple from the stored ones and their solution is 0 in any block that contains
-    them. ``solve(system, rhs) -> (x, aux)``, with ``aux``'s shapes independent of the size.
-    ``jax.lax.switch`` runs one branch when ``count`` is not batched (seeds under ``lax.map``,
-    as the dual learners run them); under ``vmap`` it would run every size, so correct but not
-    cheaper. A jitter escalation inside ``solve`` scales by the block's mean diagonal, which
-    counts the padding's ones within ``k`` (only a solve that needs jitter sees the difference).
-    """
+    them. ``solve(system, rhs) -> (x, aux)``, with ``aux``'s shapes independent of the size. A
+    jitter escalation inside ``solve`` scales by the block's mean diagonal, which counts the
+    padding's ones within ``k`` (only a solve that needs jitter sees the difference)."""
     n = system.shape[0]
-    if not sizes or sizes[-1] != n or list(sizes) != sorted(set(sizes)):
-        raise ValueError(f"sizes {sizes} must increase strictly and end at the capacity {n}")
+    if not sizes or sizes[-1] != n:
+        raise ValueError(f"sizes {sizes} must end at the capacity {n}")
 
-    def branch(k):
-        def run(operands):
-            s, r = operands
-            if k == n:
-                return solve(s, r)
-            x, aux = solve(s[:k, :k], r[:k])
-            return jnp.pad(x, (0, n - k)), aux
-        return run
+    def run_at(k):
+        if k == n:
+            return solve(system, rhs)
+        x, aux = solve(system[:k, :k], rhs[:k])
+        return jnp.pad(x, (0, n - k)), aux
 
-    if len(sizes) == 1:
-        return solve(system, rhs)
-    index = jnp.searchsorted(jnp.asarray(sizes, jnp.int32), count.astype(jnp.int32), side="left")
-    return jax.lax.switch(jnp.minimum(index, len(sizes) - 1), [branch(k) for k in sizes],
-                          (system, rhs))
+    return on_leading_block(run_at, count, sizes)
 
 
 def dual_kernel_matvec(store: SampleStore, c, state_kernel: Callable, action_table, chunk_size: int,
@@ -336,7 +344,7 @@ class DualGridLearner(BaselineLearner):
                                               self.action_grid, precision)  # (A, A)
         #: static sizes of the leading block each dual solve runs on (:func:`leading_block_sizes`)
         self.block_sizes = leading_block_sizes(config.store_capacity, config.chunk_size,
-                                               algo.dual_block_sizes)
+                                               algo.num_block_sizes)
 
     def init(self, **hyper_overrides) -> DualState:
         """The state before iteration 0; keyword arguments override hyperparameters."""

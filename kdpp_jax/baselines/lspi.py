@@ -54,6 +54,7 @@ backed-up targets. ``targets_finite`` and ``solve_ok`` say that every LSTD-Q sol
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -69,6 +70,8 @@ from kdpp_jax.baselines.dpp_linear import (
     filled_chunks,
     iteration_metrics,
     keep_state_on_fault,
+    leading_block_sizes,
+    on_leading_block,
     samples_finite,
     solve_leading_block,
     store_chunk,
@@ -314,6 +317,15 @@ def klspi_normal_equations(d: Dictionary, store: SampleStore, action_codes, para
     return LstdEquations(gram, rhs), finite
 
 
+def leading_slots(d: Dictionary, k: int) -> Dictionary:
+    """The dictionary's first ``k >= count`` slots: the same points, and the leading ``k x k``
+    block of its factor is the factor of the leading block of ``K_MM`` (lower triangular), so
+    every product over the dictionary is unchanged (the slots past ``count`` are padding)."""
+    if k == d.capacity:
+        return d
+    return Dictionary(d.states[:k], d.actions[:k], d.chol[:k, :k], d.count)
+
+
 def solve_klspi_weights(chol, eqs: LstdEquations, ridge) -> jax.Array:
     """``w = L^-T (P (P - gamma P'_pi)^T + lambda I)^-1 P r`` (LU), ``(C,)``; 0 on padding."""
     c = eqs.gram.shape[0]
@@ -365,7 +377,13 @@ class KlspiLearner(BaselineLearner):
     def __init__(self, env: Any, config: LearnerConfig, algo, precision=HIGHEST,
                  dtype=jnp.float32):
         super().__init__(env, config, algo, precision, dtype)
-        self.feature_count = int(config.dictionary_capacity)
+        cap = int(config.dictionary_capacity)
+        self.feature_count = cap
+        #: static dictionary sizes the fit runs on (the smallest holding every point; exact, as
+        #: the slots past the count are padding). Only where seeds are mapped: under ``vmap``
+        #: the switch would run every size, so there the fit takes the whole capacity.
+        self.block_sizes = (leading_block_sizes(cap, math.gcd(cap, 32), algo.num_block_sizes)
+                            if self.seed_batching == "map" else (cap,))
 
     def init(self, **hyper_overrides) -> KlspiState:
         c = self.config
@@ -399,11 +417,18 @@ class KlspiLearner(BaselineLearner):
                                     prec)
         samples, dropped = append_samples(state.samples, flat)
         # new dictionary slots carry w = 0, so Q_t is unchanged by the growth
-        weights, solution_ok, system_ok = klspi_policy_iteration(
-            d, state.weights, samples, self.action_codes, params, h.gamma, self.algo.ridge,
-            self.algo.policy_iterations, c.chunk_size, prec)
-        target_sq, residual_sq = kernel_bellman_residual(d, weights, samples, self.action_codes,
-                                                         params, h.gamma, c.chunk_size, prec)
+
+        def fit_at(k):  # the policy iteration and its residual on the first k slots
+            dk, cap = leading_slots(d, k), d.capacity
+            w, sol_ok, sys_ok = klspi_policy_iteration(
+                dk, state.weights[:k], samples, self.action_codes, params, h.gamma,
+                self.algo.ridge, self.algo.policy_iterations, c.chunk_size, prec)
+            sums = kernel_bellman_residual(dk, w, samples, self.action_codes, params, h.gamma,
+                                           c.chunk_size, prec)
+            return jnp.pad(w, (0, cap - k)), sol_ok, sys_ok, sums
+
+        weights, solution_ok, system_ok, (target_sq, residual_sq) = on_leading_block(
+            fit_at, d.count, self.block_sizes)
         test, test_metrics, final = greedy_test_rollout(
             self.env, self.preferences_fn(d, weights, params), c.test_steps)
         new_state = KlspiState(d, weights, samples, state.iteration + 1,
