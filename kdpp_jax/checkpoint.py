@@ -157,14 +157,35 @@ def _read(path: Path):
     return meta, leaves
 
 
-def _first_difference(a, b, prefix=""):
-    """The dotted key of the first difference between two JSON values, or None."""
+def code_defaults() -> dict:
+    """The JSON view of every config section's defaults in this code (all but ``env``)."""
+    import dataclasses
+
+    from kdpp_jax.config import AlgoConfig, RunConfig
+    from kdpp_jax.learner import LearnerConfig
+
+    return _normalize({"kdpp": dataclasses.asdict(LearnerConfig()),
+                       "run": dataclasses.asdict(RunConfig()),
+                       "algo": dataclasses.asdict(AlgoConfig())})
+
+
+def _first_difference(a, b, prefix="", defaults=None):
+    """The dotted key of the first difference between two JSON values, or None.
+
+    A key that ``a`` (a checkpoint's config) lacks is no difference where ``b`` holds it at its
+    value in ``defaults``: a key added to the code since the checkpoint was written, whose
+    default gives the results of the code before it (the rule for new keys here)."""
+    defaults = {} if defaults is None else defaults
     if isinstance(a, dict) and isinstance(b, dict):
         for k in list(a) + [k for k in b if k not in a]:
             key = f"{prefix}.{k}" if prefix else str(k)
+            if k not in a and isinstance(defaults, dict) and k in defaults \
+                    and defaults[k] == b[k]:
+                continue
             if k not in a or k not in b:
                 return key
-            d = _first_difference(a[k], b[k], key)
+            sub = defaults.get(k, {}) if isinstance(defaults, dict) else {}
+            d = _first_difference(a[k], b[k], key, sub)
             if d is not None:
                 return d
         return None
@@ -202,7 +223,7 @@ def load_latest_checkpoint(directory, template_state, config_dict, force: bool =
             print(f"kdpp-train: warning: skipping damaged checkpoint {path} ({e})", file=stream,
                   flush=True)
             continue
-        key = _first_difference(meta["config"], want)
+        key = _first_difference(meta["config"], want, defaults=code_defaults())
         if key is not None and not force:
             raise ConfigError(
                 f"checkpoint {path} was written with another config: {key} is "

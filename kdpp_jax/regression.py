@@ -70,13 +70,15 @@ def add_normal_equations(a: NormalEquations, b: NormalEquations) -> NormalEquati
     return NormalEquations(a.gram + b.gram, a.rhs + b.rhs)
 
 
-def cholesky_with_jitter(matrix, max_tries: int = 8, method: str = "xla", precision=HIGHEST):
-    """Cholesky factor of an SPD matrix, adding diagonal jitter (1e-7, 1e-6, ... x mean diagonal)
-    until the factor is finite. Returns ``(L, SolveInfo)``; ``ok`` is false if every try failed.
-    ``method`` is the factorisation's form (:func:`kdpp_jax.linalg.cholesky`)."""
+def cholesky_with_jitter(matrix, max_tries: int = 8, method: str = "xla", precision=HIGHEST,
+                         scale=None):
+    """Cholesky factor of an SPD matrix, adding diagonal jitter (1e-7, 1e-6, ... x ``scale``, by
+    default the mean diagonal) until the factor is finite. Returns ``(L, SolveInfo)``; ``ok`` is
+    false if every try failed. ``method`` is the factorisation's form
+    (:func:`kdpp_jax.linalg.cholesky`)."""
     n = matrix.shape[0]
     eye = jnp.eye(n, dtype=matrix.dtype)
-    scale = jnp.mean(jnp.diag(matrix))
+    scale = jnp.mean(jnp.diag(matrix)) if scale is None else jnp.asarray(scale, matrix.dtype)
 
     def attempt(jitter):
         chol = cholesky(matrix + jitter * eye, precision, method)

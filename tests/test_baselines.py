@@ -237,6 +237,36 @@ def test_solve_on_the_leading_block_equals_the_whole_solve(x64, rng, symmetric):
         solve_leading_block(solve, systems[0], rhss[0], jnp.int32(3), (16, 24))
 
 
+def test_leading_block_solve_with_jitter_and_under_vmap(x64, rng):
+    """A stored block that needs jitter (indefinite by 1e-3): with the whole system's jitter scale
+    the block solve equals the whole jittered solve; vmapped (every branch runs, selected) too."""
+    capacity, count, sizes = 48, 20, (16, 24, 40, 48)
+    b = rng.normal(size=(count, 5))
+    system = np.eye(capacity)
+    system[:count, :count] = b @ b.T - 1e-3 * np.eye(count)
+    rhs = np.zeros(capacity)
+    rhs[:count] = rng.normal(size=count)
+    system, rhs = jnp.asarray(system), jnp.asarray(rhs)
+    scale = jnp.mean(jnp.diag(system))
+
+    def solve(s, r):
+        return ridge_dual_solve(s, r, jitter_scale=scale)
+
+    whole, info = jax.jit(solve)(system, rhs)
+    block, block_info = jax.jit(lambda s, r: solve_leading_block(solve, s, r, jnp.int32(count),
+                                                                 sizes))(system, rhs)
+    assert bool(info.ok) and float(info.jitter) > 1e-3
+    assert float(block_info.jitter) == float(info.jitter)
+    np.testing.assert_allclose(block, whole, rtol=1e-9, atol=1e-12)
+    mapped = jax.jit(jax.vmap(lambda s, r, c: solve_leading_block(
+        lambda x, y: (lstdq_dual_solve(x, y), ()), s, r, c, sizes)[0]))
+    counts = jnp.asarray([20, 40], jnp.int32)
+    eye_ish = jnp.stack([system + 2e-3 * jnp.eye(capacity)] * 2)
+    got = mapped(eye_ish, jnp.stack([rhs, rhs]), counts)
+    for x in got:
+        np.testing.assert_allclose(x, np.linalg.solve(eye_ish[0], rhs), rtol=1e-9, atol=1e-12)
+
+
 def test_dual_lstdq_equals_primal_lstdq(x64, rng):
     """The dual system (K - gamma K'_pi + lambda I) c = r gives w = Phi^T c, the primal solution,
     with pi greedy w.r.t. a random dual Q (the path LSPI takes)."""
@@ -393,6 +423,31 @@ def test_klspi_at_gamma_zero_is_kdpp_regression(x64, rng):
     count, fit_klspi, fit_kdpp = solve(store)
     assert 5 < int(count) < 40  # a sparse dictionary: SoR, not the full kernel ridge
     np.testing.assert_allclose(fit_klspi, fit_kdpp, rtol=1e-8, atol=1e-8)
+
+
+def test_klspi_on_the_leading_slots_equals_the_whole_dictionary(x64, rng):
+    """KLSPI's policy iteration and residual on a dictionary's first 32 of 64 slots (its 20
+    points) equal those on all 64, whatever the seeds' batching."""
+    from kdpp_jax.baselines.lspi import kernel_bellman_residual, leading_slots
+
+    store, _, _, _, _ = random_problem(rng, n=20, capacity=32)
+    params = KernelParams(jnp.float64(0.7), jnp.float64(0.9))
+    codes = jnp.asarray(PRODUCT_CODES)
+    d = jit_grow(empty_dictionary(64, 2, 2, jnp.float64), store.obs[:20],
+                 codes[store.action[:20]], jnp.ones(20, bool), params, 1e-4, 1e-8)[0]
+    assert 0 < int(d.count) <= 32
+    w0 = jnp.zeros(64)
+
+    def fit(dk, w):
+        w, ok, sys_ok = klspi_policy_iteration(dk, w, store, codes, params, 0.9, 1e-4, 2, 8)
+        return w, ok & sys_ok, kernel_bellman_residual(dk, w, store, codes, params, 0.9, 8)
+
+    whole, ok, sums = jax.jit(fit)(d, w0)
+    part, ok2, sums2 = jax.jit(fit)(leading_slots(d, 32), w0[:32])
+    assert bool(ok) and bool(ok2) and leading_slots(d, 64) is d
+    np.testing.assert_allclose(part, whole[:32], rtol=1e-9, atol=1e-12)
+    assert np.all(np.asarray(whole[32:]) == 0.0)
+    np.testing.assert_allclose(sums2, sums, rtol=1e-9)
 
 
 def test_klspi_normal_equations_both_orders_match_a_numpy_reference(x64, rng):

@@ -131,6 +131,27 @@ def test_config_mismatch(tmp_path, learner_state):
         load_latest_checkpoint(d, three, other, force=True)
 
 
+def test_a_key_added_since_counts_at_its_default(tmp_path, learner_state):
+    """A checkpoint written before a config key existed resumes while the key is at its default
+    here, and names the key where it is not."""
+    import json
+    cfg, state, template = learner_state
+    old = json.loads(json.dumps(cfg.to_dict()))
+    del old["algo"]["num_block_sizes"], old["kdpp"]["explore_schedule"]
+    d = tmp_path / "ck"
+    save_checkpoint(d, state, 1, [None, None], EXTRA, old)
+    ck = load_latest_checkpoint(d, template, cfg.to_dict())
+    assert ck.iteration == 1
+    other = load_config(write(tmp_path, TINY6, "b.toml"), ["algo.num_block_sizes=1"]).to_dict()
+    with pytest.raises(ConfigError, match="algo.num_block_sizes"):
+        load_latest_checkpoint(d, template, other)
+    save_checkpoint(d, state, 2, [None, None], EXTRA, cfg.to_dict())  # a key the live one lacks
+    lacking = json.loads(json.dumps(cfg.to_dict()))
+    del lacking["algo"]["num_block_sizes"]
+    with pytest.raises(ConfigError, match="algo.num_block_sizes"):
+        load_latest_checkpoint(d, template, lacking)
+
+
 # --- the command line ---------------------------------------------------------------------------
 
 

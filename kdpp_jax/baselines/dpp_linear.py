@@ -212,9 +212,10 @@ def dpp_dual_system(store: SampleStore, c, state_kernel: Callable, action_table,
     return system, y, finite
 
 
-def ridge_dual_solve(system, y) -> tuple[jax.Array, SolveInfo]:
-    """``c = system^-1 y`` for the SPD ridge system, by Cholesky with jitter escalation."""
-    chol, info = cholesky_with_jitter(system)
+def ridge_dual_solve(system, y, jitter_scale=None) -> tuple[jax.Array, SolveInfo]:
+    """``c = system^-1 y`` for the SPD ridge system, by Cholesky with jitter escalation (in steps
+    of ``jitter_scale``, by default the system's mean diagonal)."""
+    chol, info = cholesky_with_jitter(system, scale=jitter_scale)
     return cho_solve((chol, True), y), info
 
 
@@ -224,8 +225,9 @@ def leading_block_sizes(capacity: int, unit: int, num_sizes: int) -> tuple[int, 
     ``num_sizes = 1`` gives ``(capacity,)``.
 
     The store fills from row 0, so with T iterations of equal batches iteration t needs only the
-    leading ``t / T`` of the capacity; an O(N^3) solve over that block instead of the whole
-    capacity costs about ``sum_t (t / T)^3 ~ T / 4`` full solves over a run instead of T."""
+    leading ``t / T`` of the capacity; O(N^3) solves over those blocks cost about
+    ``(1 / B) sum_j (j / B)^3`` of the full ones over a run (0.32 for B = 8 sizes, 1/4 as B
+    grows)."""
     if capacity % unit:
         raise ValueError(f"capacity {capacity} is not a multiple of {unit}")
     if num_sizes < 1:
@@ -258,8 +260,9 @@ def solve_leading_block(solve: Callable, system, rhs, count, sizes: tuple[int, .
     Exact: the rows and columns at and past ``count`` are the identity with right-hand side 0,
     so they decouple from the stored ones and their solution is 0 in any block that contains
     them. ``solve(system, rhs) -> (x, aux)``, with ``aux``'s shapes independent of the size. A
-    jitter escalation inside ``solve`` scales by the block's mean diagonal, which counts the
-    padding's ones within ``k`` (only a solve that needs jitter sees the difference)."""
+    jitter escalation inside ``solve`` must take its scale from the whole system (as
+    :class:`DppLinearLearner` passes it): the block's own mean diagonal would count the padding's
+    ones differently, and the jittered padding still decouples."""
     n = system.shape[0]
     if not sizes or sizes[-1] != n:
         raise ValueError(f"sizes {sizes} must end at the capacity {n}")
@@ -401,7 +404,9 @@ class DppLinearLearner(DualGridLearner):
             weights, finite, ok, _, _, _ = carry
             system, y, finite_i = dpp_dual_system(samples, weights, kernel, self.action_table,
                                                   h.gamma, h.eta, h.sigma, c.chunk_size, prec)
-            new_weights, info = solve_leading_block(ridge_dual_solve, system, y, samples.count,
+            solve = functools.partial(ridge_dual_solve,  # jitter steps of the whole system's
+                                      jitter_scale=jnp.mean(jnp.diag(system)))
+            new_weights, info = solve_leading_block(solve, system, y, samples.count,
                                                     self.block_sizes)
             good = finite_i & info.ok & jnp.all(jnp.isfinite(new_weights))
             fitted = dual_kernel_matvec(samples, new_weights, kernel, self.action_table,
