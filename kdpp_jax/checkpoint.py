@@ -175,17 +175,15 @@ def _first_difference(a, b, prefix="", defaults=None):
     A key that ``a`` (a checkpoint's config) lacks is no difference where ``b`` holds it at its
     value in ``defaults``: a key added to the code since the checkpoint was written, whose
     default gives the results of the code before it (the rule for new keys here)."""
-    defaults = {} if defaults is None else defaults
+    defaults = defaults if isinstance(defaults, dict) else {}
     if isinstance(a, dict) and isinstance(b, dict):
         for k in list(a) + [k for k in b if k not in a]:
             key = f"{prefix}.{k}" if prefix else str(k)
-            if k not in a and isinstance(defaults, dict) and k in defaults \
-                    and defaults[k] == b[k]:
+            if k not in a and k in defaults and defaults[k] == b[k]:
                 continue
             if k not in a or k not in b:
                 return key
-            sub = defaults.get(k, {}) if isinstance(defaults, dict) else {}
-            d = _first_difference(a[k], b[k], key, sub)
+            d = _first_difference(a[k], b[k], key, defaults.get(k))
             if d is not None:
                 return d
         return None
@@ -215,7 +213,7 @@ def load_latest_checkpoint(directory, template_state, config_dict, force: bool =
     import jax.numpy as jnp
 
     stream = sys.stderr if stream is None else stream
-    want = _normalize(config_dict)
+    want, defaults = _normalize(config_dict), code_defaults()
     for _, path in reversed(list_checkpoints(directory)):
         try:
             meta, leaves = _read(path)
@@ -223,7 +221,7 @@ def load_latest_checkpoint(directory, template_state, config_dict, force: bool =
             print(f"kdpp-train: warning: skipping damaged checkpoint {path} ({e})", file=stream,
                   flush=True)
             continue
-        key = _first_difference(meta["config"], want, defaults=code_defaults())
+        key = _first_difference(meta["config"], want, defaults=defaults)
         if key is not None and not force:
             raise ConfigError(
                 f"checkpoint {path} was written with another config: {key} is "
