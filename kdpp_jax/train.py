@@ -24,11 +24,11 @@ Writes to DIR (default ``runs/<config name>``):
 unless CONFIG is given; a CONFIG that differs from the checkpoint's is refused unless ``--force``),
 and gives the same metrics.jsonl and summary.json as an uninterrupted run (except wall times and
 ``peak_memory_bytes``, measurements of the processes).
-Ctrl-C stops after the iteration in progress, with its checkpoint saved.
+Ctrl-C (SIGINT) or SIGTERM (a scheduler's time limit, ``timeout``) stops after the iteration in
+progress, with its checkpoint saved; a second signal stops at once.
 
 Exit codes: 0 on a completed run (whatever its success rate) or an intractable baseline, 2 on a
-bad config or command line,
-130 when interrupted by Ctrl-C (SIGINT).
+bad config or command line, 130 when interrupted by SIGINT, 143 by SIGTERM.
 """
 
 from __future__ import annotations
@@ -281,11 +281,13 @@ def build_mesh(cfg: Config):
 
 
 class Interrupted(Exception):
-    """Training stopped by SIGINT; ``iteration`` iterations are saved in the newest checkpoint."""
+    """Training stopped by SIGINT or SIGTERM (``signum``); ``iteration`` iterations are saved in
+    the newest checkpoint."""
 
-    def __init__(self, iteration: int):
+    def __init__(self, iteration: int, signum: int = 2):
         super().__init__(iteration)
         self.iteration = iteration
+        self.signum = signum
 
 
 def _write_atomic(path: Path, text: str) -> None:
@@ -315,33 +317,37 @@ def train(cfg: Config, out_dir: Path, label: str | None = "kdpp", quiet: bool = 
     """Runs the configured experiment; returns the summary (also written to ``out_dir``).
 
     A checkpoint is saved to ``out_dir`` after every ``checkpoint_every`` iterations (1: every
-    one, the default; 0: only on SIGINT), and always at the last iteration. With ``resume``, training continues
+    one, the default; 0: only on a signal), and always at the last iteration. With ``resume``, training continues
     from the newest good checkpoint there (:func:`kdpp_jax.checkpoint.load_latest_checkpoint`; a
-    config mismatch raises :class:`ConfigError` unless ``force``). SIGINT stops training after the
-    iteration in progress, with its checkpoint saved, by raising :class:`Interrupted`.
+    config mismatch raises :class:`ConfigError` unless ``force``). SIGINT (Ctrl-C) or SIGTERM (what
+    a batch scheduler or ``timeout`` sends at a time limit) stops training after the iteration in
+    progress, with its checkpoint saved, by raising :class:`Interrupted`; a second one stops it at
+    once (the newest checkpoint on disk stays intact).
     """
     import signal
 
     stop = []
     last_saved = [0]
 
-    def on_sigint(signum, frame):
-        if stop:  # a second Ctrl-C: stop now; the newest checkpoint on disk is intact
+    def on_signal(signum, frame):
+        if stop:  # a second signal: stop now; the newest checkpoint on disk is intact
             raise KeyboardInterrupt
         stop.append(signum)
 
+    previous = {}
     try:
-        previous_handler = signal.signal(signal.SIGINT, on_sigint)
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, on_signal)
     except ValueError:  # not the main thread
-        previous_handler = None
+        pass
     try:
         return _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved,
                       checkpoint_every)
     except KeyboardInterrupt:
-        raise Interrupted(last_saved[0]) from None
+        raise Interrupted(last_saved[0], stop[0] if stop else signal.SIGINT) from None
     finally:
-        if previous_handler is not None:
-            signal.signal(signal.SIGINT, previous_handler)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoint_every) -> dict:
@@ -456,13 +462,13 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
         save_checkpoint(out_dir, state, t + 1, success_at, extra, config_dict)
         last_saved[0] = t + 1
         if stop:
-            raise Interrupted(t + 1)
+            raise Interrupted(t + 1, stop[0])
 
     # the DPP/LSPI duals are N x N per seed: check the compiled program fits before running it
     memory_limit = device_memory_bytes() if cfg.algo.name in ("dpp", "lspi") else None
     try:
         if stop:  # Ctrl-C during compilation or loading
-            raise Interrupted(start)
+            raise Interrupted(start, stop[0])
         state, success_at = run_batched(learner, state, seed_keys, cfg.kdpp.max_iterations,
                                         on_iteration, start_iteration=start,
                                         success_at=success_at, after_iteration=after_iteration,
@@ -637,7 +643,7 @@ def main(argv=None) -> int:
     except Interrupted as e:
         print(f"kdpp-train: interrupted at iteration {e.iteration}; resume with: "
               f"kdpp-train --resume {out}", file=sys.stderr, flush=True)
-        return 130
+        return 128 + int(e.signum)
     label = summary["config"]
     if summary.get("status") == "intractable":
         print(f"{label}: intractable: {summary['reason']}")

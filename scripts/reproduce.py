@@ -1,7 +1,7 @@
 """Section IV of the paper as one grid: arms x algorithms x seeds, one ``kdpp-train`` run each.
 
     python3 scripts/reproduce.py [--seeds 10] [--only arm4,arm10] [--algos kdpp,klspi] [--stretch]
-        [--skip-existing] [--set section.key=value ...] [--timeout S]
+        [--skip-existing | --resume] [--set section.key=value ...] [--timeout S [--grace S]]
         [--out-root runs/reproduce] [--docs docs]
     python3 scripts/reproduce.py --report-only [--out-root runs/reproduce] [--docs docs]
 
@@ -16,6 +16,10 @@ subprocess,
 so that its peak memory is its own and a failure does not stop the grid: a run that exits nonzero
 or leaves no summary.json is recorded as failed, with its last stderr line, in
 ``OUT_ROOT/<arm>-<algo>/reproduce.json`` (beside ``stdout.log`` and ``stderr.log``).
+A run past ``--timeout`` gets a SIGTERM: kdpp-train ends the iteration in progress, saves a
+checkpoint and exits (killed if it has not within ``--grace`` seconds); ``--resume`` later
+continues it from there (and reuses the combinations that finished), so a long row can be run
+in pieces, on one machine or several, without losing iterations.
 
 Then, from every run record under OUT_ROOT (not only this invocation's), writes
 
@@ -38,6 +42,7 @@ import json
 import math
 import re
 import shlex
+import signal
 import subprocess
 import sys
 import time
@@ -132,15 +137,18 @@ def algo_override(algo: str) -> list[str]:
 
 
 def train_command(arm: Arm, algo: str, seeds: int, run_dir: Path, sets,
-                  runnable: bool = False) -> list[str]:
+                  runnable: bool = False, resume: bool = False) -> list[str]:
     """The kdpp-train command line of one combination: as shown in the docs, or with
-    ``runnable`` this interpreter and absolute paths."""
+    ``runnable`` this interpreter and absolute paths; with ``resume``, continuing the newest
+    checkpoint in ``run_dir`` (the same config, so kdpp-train's config check passes)."""
     python, config, out = "python", arm.config, shown_path(run_dir)
     if runnable:
         python, config, out = sys.executable, str(ROOT / arm.config), str(run_dir.resolve())
-    # one checkpoint at the end (not every iteration): the grid is resumable per combination
-    cmd = [python, "-m", "kdpp_jax.train", config, "--seeds", str(seeds), "--out", out, "--quiet",
-           "--checkpoint-every", "0", *algo_override(algo)]
+    # checkpoints only at the end and on a signal (a timeout sends one, see run_subprocess), not
+    # every iteration: a stopped combination continues with --resume
+    cmd = [python, "-m", "kdpp_jax.train", config, "--seeds", str(seeds),
+           "--resume" if resume else "--out", out, "--quiet", "--checkpoint-every", "0",
+           *algo_override(algo)]
     for s in sets:
         cmd += ["--set", s]
     return cmd
@@ -154,27 +162,63 @@ def last_line(path: Path) -> str:
     return lines[-1] if lines else ""
 
 
-def run_combination(arm: Arm, algo: str, args, out_root: Path) -> dict:
-    """Runs one (arm, algorithm) as a subprocess; returns and writes its ``reproduce.json``."""
+def has_checkpoint(run_dir: Path) -> bool:
+    from kdpp_jax.checkpoint import list_checkpoints
+
+    return bool(list_checkpoints(run_dir)) if run_dir.is_dir() else False
+
+
+def run_subprocess(argv, out, err, timeout, grace):
+    """Runs ``argv``; returns ``(returncode, reason)``. Past ``timeout`` seconds the run gets a
+    SIGTERM, on which kdpp-train stops after the iteration in progress and saves its checkpoint
+    (so ``--resume`` loses nothing; before its handler is in place, during start-up, SIGTERM ends
+    it at once, with nothing yet to save); if it has not exited ``grace`` seconds later it is
+    killed. A Ctrl-C here reaches the run too (the same process group): it is waited for the
+    same way."""
+    proc = subprocess.Popen(argv, cwd=ROOT, stdout=out, stderr=err)
+    try:
+        try:
+            return proc.wait(timeout=timeout), None
+        except subprocess.TimeoutExpired:
+            reason = f"timed out after {timeout:g} s"
+            proc.send_signal(signal.SIGTERM)
+        except KeyboardInterrupt:
+            reason = "interrupted"
+        try:
+            return proc.wait(timeout=grace), reason
+        except (subprocess.TimeoutExpired, KeyboardInterrupt):
+            proc.kill()
+            proc.wait()
+            return None, f"{reason}; killed {grace:g} s later (no checkpoint of the last iterations)"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def run_combination(arm: Arm, algo: str, args, out_root: Path, resume: bool = False) -> dict:
+    """Runs one (arm, algorithm) as a subprocess; returns and writes its ``reproduce.json``.
+    With ``resume``, continues the run's newest checkpoint; the record's ``elapsed_s`` then adds
+    the earlier attempts' (each attempt's own is in ``attempts_s``)."""
     run_dir = out_root / f"{arm.name}-{algo}"
     run_dir.mkdir(parents=True, exist_ok=True)
+    earlier = read_json(run_dir / "reproduce.json") if resume else None
+    attempts = list((earlier or {}).get("attempts_s") or
+                    ([earlier["elapsed_s"]] if earlier and "elapsed_s" in earlier else []))
     for stale in ("summary.json", "reproduce.json"):  # never mistake an old result for this one
         (run_dir / stale).unlink(missing_ok=True)
-    argv = train_command(arm, algo, args.seeds, run_dir, args.set, runnable=True)
+    argv = train_command(arm, algo, args.seeds, run_dir, args.set, runnable=True, resume=resume)
     record = {"arm": arm.name, "algo": algo, "seeds": args.seeds, "sets": list(args.set),
               "command": shlex.join(train_command(arm, algo, args.seeds, run_dir, args.set)),
               "out_root": shown_path(out_root)}
     t0 = time.perf_counter()
-    with open(run_dir / "stdout.log", "w") as out, open(run_dir / "stderr.log", "w") as err:
-        try:
-            rc = subprocess.run(argv, cwd=ROOT, stdout=out, stderr=err, timeout=args.timeout,
-                                check=False).returncode
-            reason = None
-        except subprocess.TimeoutExpired:
-            rc, reason = None, f"timed out after {args.timeout:g} s"
-        except KeyboardInterrupt:
-            rc, reason = None, "interrupted"
-    record.update(returncode=rc, elapsed_s=time.perf_counter() - t0)
+    with open(run_dir / "stdout.log", "a" if resume else "w") as out, \
+            open(run_dir / "stderr.log", "a" if resume else "w") as err:
+        rc, reason = run_subprocess(argv, out, err, args.timeout, args.grace)
+    attempts.append(time.perf_counter() - t0)
+    record.update(returncode=rc, elapsed_s=sum(attempts))
+    if len(attempts) > 1:
+        record["attempts_s"] = attempts
     summary = read_json(run_dir / "summary.json")
     if summary is not None and summary.get("status") == "intractable":
         record["status"] = "intractable"
@@ -184,10 +228,12 @@ def run_combination(arm: Arm, algo: str, args, out_root: Path) -> dict:
         tail = last_line(run_dir / "stderr.log")
         if reason is None and rc == 0:  # exited cleanly without its result
             reason = "exit code 0 but no summary.json" + (f"; {tail}" if tail else "")
+        if reason is not None and rc in (130, 143) and has_checkpoint(run_dir):
+            reason += "; stopped with its checkpoint (continue with --resume)"
         record["status"] = "failed"
         record["reason"] = reason or tail or f"exit code {rc}"
     (run_dir / "reproduce.json").write_text(json.dumps(record, indent=2) + "\n")
-    if reason == "interrupted":
+    if reason is not None and reason.startswith("interrupted"):
         raise KeyboardInterrupt
     return record
 
@@ -675,8 +721,15 @@ def parse_args(argv):
                    help="reuse combinations whose summary.json exists (resume a grid)")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override passed to every run; repeatable")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the grid: reuse combinations whose summary.json exists, "
+                        "continue those stopped with a checkpoint (a --timeout), run the rest")
     p.add_argument("--timeout", type=float, metavar="S",
-                   help="stop a run after S seconds and record it as failed (default: none)")
+                   help="stop a run after S seconds (a SIGTERM: it ends the iteration in progress "
+                        "and saves a checkpoint) and record it as failed (default: none)")
+    p.add_argument("--grace", type=float, default=300.0, metavar="S",
+                   help="after a --timeout, kill a run that has not stopped within S seconds "
+                        "(default 300)")
     p.add_argument("--out-root", default=str(DEFAULT_OUT_ROOT),
                    help="where the run directories go (default runs/reproduce)")
     p.add_argument("--docs", default=str(DEFAULT_DOCS),
@@ -689,6 +742,8 @@ def parse_args(argv):
         p.error(f"--seeds must be >= 1, got {args.seeds}")
     if args.timeout is not None and args.timeout <= 0:
         p.error(f"--timeout must be > 0, got {args.timeout:g}")
+    if args.grace < 0:
+        p.error(f"--grace must be >= 0, got {args.grace:g}")
     try:
         args.combinations = selected(args)
     except ValueError as e:
@@ -702,7 +757,7 @@ def run_grid(args, out_root: Path) -> None:
     for i, (arm, algo) in enumerate(combos, 1):
         tag = f"[{i}/{len(combos)}] {arm.name}-{algo}"
         run_dir = out_root / f"{arm.name}-{algo}"
-        if args.skip_existing and (run_dir / "summary.json").is_file():
+        if (args.skip_existing or args.resume) and (run_dir / "summary.json").is_file():
             row = collect_row(run_dir, arm.name, algo)
             made = (row.get("seeds"), row.get("sets"))
             other = "" if made == (args.seeds, list(args.set)) else (
@@ -710,9 +765,11 @@ def run_grid(args, out_root: Path) -> None:
             print(f"{tag}: exists, reused ({row['status']}){other}: {one_line(row)}",
                   file=sys.stderr, flush=True)
             continue
-        cmd = shlex.join(train_command(arm, algo, args.seeds, run_dir, args.set))
-        print(f"{tag}: running {cmd}", file=sys.stderr, flush=True)
-        record = run_combination(arm, algo, args, out_root)
+        resume = args.resume and has_checkpoint(run_dir)
+        cmd = shlex.join(train_command(arm, algo, args.seeds, run_dir, args.set, resume=resume))
+        print(f"{tag}: {'continuing' if resume else 'running'} {cmd}", file=sys.stderr,
+              flush=True)
+        record = run_combination(arm, algo, args, out_root, resume=resume)
         row = collect_row(run_dir, arm.name, algo)
         print(f"{tag}: {record['status']} after {record['elapsed_s']:.1f} s (grid "
               f"{time.perf_counter() - t_grid:.0f} s): {one_line(row)}", file=sys.stderr,

@@ -270,6 +270,28 @@ def test_sigint_saves_and_resumes(tmp_path, reference):
     assert summary(out) == ref["summary"]
 
 
+def test_sigterm_saves_like_sigint(tmp_path):
+    """SIGTERM (a scheduler's time limit; scripts/reproduce.py's --timeout) stops after the
+    iteration in progress with its checkpoint, exit code 143."""
+    cfg = write(tmp_path, TINY6)
+    out = tmp_path / "run"
+    proc, log = start([cfg, "--seeds", 2, "--out", out], out, "sigterm.log")
+    try:
+        wait_for(out / "ckpt-00001.npz", proc)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=120) == 143
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    log.seek(0)
+    text = log.read()
+    assert "Traceback" not in text
+    m = re.search(r"^kdpp-train: interrupted at iteration (\d+); resume with", text, re.M)
+    assert m, text
+    assert list_checkpoints(out)[-1][0] == int(m.group(1)) >= 1
+    assert not (out / "summary.json").exists()
+
+
 def test_checkpoint_every_zero_saves_only_the_end(tmp_path):
     cfg = write(tmp_path, TINY6)
     out = tmp_path / "run"

@@ -6,6 +6,7 @@ import re
 import shutil
 import subprocess
 import sys
+import time
 import tomllib
 from pathlib import Path
 
@@ -208,9 +209,101 @@ def test_command_line_errors():
 
 def test_a_run_past_its_timeout_is_recorded_as_failed(tmp_path):
     pytest.importorskip("matplotlib")
+    # SIGTERM at 0.5 s, most likely during kdpp-train's start-up (before its handler is in
+    # place: it ends at once), else after its first iteration with a checkpoint
     proc = reproduce("--only", "arm10_10x50", "--algos", "kdpp", "--timeout", "0.5", *TINY,
                      "--out-root", str(tmp_path / "runs"), "--docs", str(tmp_path / "docs"))
     assert proc.returncode == 0, proc.stderr
     record = json.loads((tmp_path / "runs" / "arm10_10x50-kdpp" / "reproduce.json").read_text())
-    assert record["status"] == "failed" and record["reason"] == "timed out after 0.5 s"
+    assert record["status"] == "failed" and record["reason"] in (
+        "timed out after 0.5 s",
+        "timed out after 0.5 s; stopped with its checkpoint (continue with --resume)")
     assert "timed out after 0.5 s" in (tmp_path / "docs" / "results.md").read_text()
+
+
+def _reproduce_module():
+    sys.path.insert(0, str(ROOT / "scripts"))
+    import reproduce as module
+
+    return module
+
+
+# A child that says when its SIGTERM handler is in place, then waits; on SIGTERM it exits 143 (as
+# kdpp-train does after saving its checkpoint), or ignores it with IGNORE set.
+CHILD = """
+import os, signal, sys, time
+if os.environ.get("IGNORE"):
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+else:
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
+open(sys.argv[1], "w").close()
+time.sleep(60)
+"""
+
+
+@pytest.mark.parametrize("ignore", [False, True])
+def test_a_timeout_sends_sigterm_then_kills_after_the_grace(tmp_path, monkeypatch, ignore):
+    module = _reproduce_module()
+    ready = tmp_path / "ready"
+    if ignore:
+        monkeypatch.setenv("IGNORE", "1")
+    with open(tmp_path / "out", "w") as out, open(tmp_path / "err", "w") as err:
+        t0 = time.perf_counter()
+        rc, reason = module.run_subprocess([sys.executable, "-c", CHILD, str(ready)], out, err,
+                                           timeout=10.0, grace=1.0)
+        elapsed = time.perf_counter() - t0
+    assert ready.exists()  # the signal came after the handler was in place
+    assert elapsed < 30
+    if ignore:  # still running after the grace: killed
+        assert rc is None and reason == ("timed out after 10 s; killed 1 s later (no checkpoint "
+                                         "of the last iterations)")
+    else:
+        assert rc == 143 and reason == "timed out after 10 s"
+
+
+def test_run_subprocess_returns_the_exit_code_within_the_timeout(tmp_path):
+    module = _reproduce_module()
+    with open(tmp_path / "out", "w") as out, open(tmp_path / "err", "w") as err:
+        assert module.run_subprocess([sys.executable, "-c", "raise SystemExit(3)"], out, err,
+                                     timeout=60.0, grace=1.0) == (3, None)
+        assert module.run_subprocess([sys.executable, "-c", "pass"], out, err, timeout=None,
+                                     grace=1.0) == (0, None)
+
+
+def _without_wall(path: Path) -> list[dict]:
+    rows = [json.loads(line) for line in path.read_text().splitlines()]
+    return [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
+
+
+def test_resume_continues_a_stopped_combination_from_its_checkpoint(tmp_path):
+    """A combination stopped after iteration 1 of 2 (its checkpoint kept, as a timeout leaves it)
+    is continued by --resume: the same metrics and summary as the whole run, and the record adds
+    the attempts' times."""
+    pytest.importorskip("matplotlib")
+    module = _reproduce_module()
+    runs = tmp_path / "runs"
+    run_dir = runs / "arm10_10x50-kdpp"
+    sets = [TINY[i + 1] for i, a in enumerate(TINY) if a == "--set"]
+    argv = module.train_command(module.ARM_BY_NAME["arm10_10x50"], "kdpp", 2, run_dir, sets,
+                                runnable=True) + ["--checkpoint-every", "1"]
+    whole = subprocess.run(argv, capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert whole.returncode == 0, whole.stderr
+    metrics, summary = _without_wall(run_dir / "metrics.jsonl"), json.loads(
+        (run_dir / "summary.json").read_text())
+    # as a run stopped after iteration 1 leaves its directory
+    (run_dir / "ckpt-00002.npz").unlink()
+    (run_dir / "summary.json").unlink()
+    (run_dir / "reproduce.json").write_text(json.dumps(
+        {"status": "failed", "reason": "timed out after 5 s", "elapsed_s": 5.0}))
+    proc = reproduce("--resume", "--only", "arm10_10x50", "--algos", "kdpp", *TINY,
+                     "--out-root", str(runs), "--docs", str(tmp_path / "docs"))
+    assert proc.returncode == 0, proc.stderr
+    assert "continuing" in proc.stderr and "--resume" in proc.stderr
+    record = json.loads((run_dir / "reproduce.json").read_text())
+    assert record["status"] == "ok" and record["attempts_s"][0] == 5.0
+    assert record["elapsed_s"] == pytest.approx(sum(record["attempts_s"]))
+    assert "--out" in record["command"]  # the docs show the command of a whole run
+    assert _without_wall(run_dir / "metrics.jsonl") == metrics
+    resumed = json.loads((run_dir / "summary.json").read_text())
+    for key in ("iterations_to_success", "final_reward", "dictionary_size", "seeds"):
+        assert resumed[key] == summary[key], key
