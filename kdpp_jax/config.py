@@ -83,9 +83,10 @@ class AlgoConfig:
     #: DPP/LSPI: the largest estimated peak memory of the N x N dual system, in 10^9 bytes; above
     #: it the run is reported intractable instead of started
     max_dual_gb: float = 40.0
-    #: DPP/LSPI/KLSPI: how many leading-block sizes (up to the capacity) the N x N dual solve
-    #: (DPP, LSPI) or KLSPI's fit on the dictionary picks from, the smallest that holds every
-    #: stored sample or dictionary point; 1: always the whole capacity
+    #: how many leading-block sizes (up to the capacity) the N x N dual solve (DPP, LSPI), or
+    #: KLSPI's fit and KDPP's regression on the dictionary, pick from: the smallest that holds
+    #: every stored sample or dictionary point; 1: always the whole capacity. KLSPI and KDPP use
+    #: it only where seeds run one after another (a switch under vmap runs every size)
     num_block_sizes: int = 8
 
 

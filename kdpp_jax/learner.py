@@ -22,11 +22,13 @@ non-finite target or a failed solve leaves the previous alpha in place and is fl
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
+from kdpp_jax.blocks import leading_block_sizes, leading_slots, on_leading_block
 from kdpp_jax.dictionary import Dictionary, empty_dictionary, grow_dictionary
 from kdpp_jax.dpp import boltzmann_entropy, dpp_target, entropy_sample
 from kdpp_jax.gram import (
@@ -230,10 +232,17 @@ class Learner:
 
     The result is the single-device one up to the order of floating-point sums (tested). Without a
     mesh nothing of this is traced, so one device costs nothing extra.
+
+    Where seeds run one after another (``seed_batching == "map"``, no mesh), the regression
+    (lines 16-20) runs on the smallest of ``num_block_sizes`` static leading blocks of the
+    dictionary's slots that holds its points (:func:`kdpp_jax.blocks.on_leading_block`): the
+    slots past the count are padding (zero kernel columns, identity factor, ``alpha = 0``), so
+    the result is the whole capacity's up to rounding (tested), at the cost of the points held.
+    Under ``vmap`` a switch runs every size, so there it keeps the whole capacity.
     """
 
     def __init__(self, env: Any, config: LearnerConfig, precision=HIGHEST, dtype=jnp.float32,
-                 mesh=None, solve: str = "xla", factor: str = "xla"):
+                 mesh=None, solve: str = "xla", factor: str = "xla", num_block_sizes: int = 8):
         self.env = env
         self.config = config
         self.precision = precision
@@ -257,6 +266,10 @@ class Learner:
         self.incremental_gram = self.dtype == jnp.float64
         #: incremented each time ``iteration`` is traced (a retracing guard for tests)
         self.trace_count = 0
+        cap = int(config.dictionary_capacity)
+        #: static dictionary sizes the regression runs on (see the class docstring)
+        self.block_sizes = (leading_block_sizes(cap, math.gcd(cap, 32), num_block_sizes)
+                            if mesh is None and self.seed_batching == "map" else (cap,))
 
     def init(self, **hyper_overrides) -> LearnerState:
         """The state before iteration 0; keyword arguments override hyperparameters."""
@@ -371,9 +384,10 @@ class Learner:
         """
         c, h = self.config, state.hyper
         params = h.kernel
+        slots = c.dictionary_capacity  # the jitter's scale: the whole system's, on any block
         if self.incremental_gram:
             gram = self.update_gram(state.gram, state.dictionary, d, samples, local, stored, params)
-            factor, info = factor_system(gram, h.sigma, self.factor, self.precision)
+            factor, info = factor_system(gram, h.sigma, self.factor, self.precision, slots)
 
         def sweep(_, carry):
             alpha, _, finite, ok, _, _, _ = carry
@@ -383,7 +397,7 @@ class Learner:
                 fac, inf = factor, info
             else:
                 eqs, finite_i, sq = self.normal_equations(d, alpha, samples, params, h.gamma, h.eta)
-                fac, inf = factor_system(eqs.gram, h.sigma, self.factor, self.precision)
+                fac, inf = factor_system(eqs.gram, h.sigma, self.factor, self.precision, slots)
             new_alpha = dual_weights(d.chol, fac, eqs.rhs, self.precision, self.solve)
             good = finite_i & inf.ok & jnp.all(jnp.isfinite(new_alpha))
             residual = relative_fit_residual(d.chol, eqs, new_alpha, sq)
@@ -393,6 +407,24 @@ class Learner:
         zero = jnp.zeros((), self.dtype)
         init = (state.alpha, state.gram, jnp.array(True), jnp.array(True), zero, zero, zero)
         return jax.lax.fori_loop(0, c.sweeps, sweep, init)
+
+    def regression_on_block(self, state: LearnerState, d: Dictionary, samples: SampleStore,
+                            local: Transitions, stored):
+        """:meth:`regression` on the smallest leading block of ``self.block_sizes`` dictionary
+        slots that holds ``d``'s points (the old dictionary's too: it is a prefix), its alpha and
+        ``P P^T`` padded back to the capacity with zeros (what they are there)."""
+        cap = d.capacity
+
+        def run_at(k):
+            if k == cap:
+                return self.regression(state, d, samples, local, stored)
+            old = state._replace(dictionary=leading_slots(state.dictionary, k),
+                                 alpha=state.alpha[:k], gram=state.gram[:k, :k])
+            alpha, gram, *rest = self.regression(old, leading_slots(d, k), samples, local, stored)
+            return (jnp.pad(alpha, (0, cap - k)), jnp.pad(gram, ((0, cap - k), (0, cap - k))),
+                    *rest)
+
+        return on_leading_block(run_at, d.count, self.block_sizes)
 
     def full_gram(self, state: LearnerState):
         """``P P^T`` recomputed from the stored samples (the reference of the kept one)."""
@@ -473,9 +505,9 @@ class Learner:
         )
         samples, dropped = self.store_samples(state.samples, local)
 
-        # Lines 16-20.
+        # Lines 16-20, on the leading block of dictionary slots that holds its points.
         alpha, gram, targets_finite, solve_ok, target_sq, fit_residual, solve_jitter = (
-            self.regression(state, d, samples, local, dropped == 0))
+            self.regression_on_block(state, d, samples, local, dropped == 0))
 
         prefs = self.preferences_fn(d, alpha, params)  # the action weights once, for both uses
         test, test_metrics, final = self.test_rollout(d, alpha, params, prefs)
@@ -543,5 +575,6 @@ def data_mesh(devices: int | None = None):
 
 
 def make_learner(env: Any, config: LearnerConfig, precision=HIGHEST, dtype=jnp.float32,
-                 mesh=None, solve: str = "xla", factor: str = "xla") -> Learner:
-    return Learner(env, config, precision, dtype, mesh, solve, factor)
+                 mesh=None, solve: str = "xla", factor: str = "xla",
+                 num_block_sizes: int = 8) -> Learner:
+    return Learner(env, config, precision, dtype, mesh, solve, factor, num_block_sizes)

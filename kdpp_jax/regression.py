@@ -108,14 +108,22 @@ def whitened_gram(chol, knm, precision=HIGHEST, solve: str = "xla") -> jax.Array
     return jnp.matmul(p, p.T, precision=precision)
 
 
-def factor_system(gram, sigma, method: str = "xla",
-                  precision=HIGHEST) -> tuple[jax.Array, SolveInfo]:
+def factor_system(gram, sigma, method: str = "xla", precision=HIGHEST,
+                  slots: int | None = None) -> tuple[jax.Array, SolveInfo]:
     """Cholesky factor of ``P P^T + sigma^2 I`` (with jitter escalation): the system matrix does
     not depend on the targets, so one factor serves every sweep of an iteration. ``method``: the
-    factorisation's form (:func:`kdpp_jax.linalg.cholesky`)."""
+    factorisation's form (:func:`kdpp_jax.linalg.cholesky`).
+
+    The jitter steps are the system's mean diagonal over ``slots`` slots (default: its own size).
+    A leading block of a padded system passes the whole capacity, so that its steps are the whole
+    system's (padded slots have ``P P^T = 0``, diagonal ``sigma^2``) and the block's factor is the
+    whole one's leading block, jitter included."""
     c = gram.shape[0]
-    return cholesky_with_jitter(gram + jnp.square(sigma) * jnp.eye(c, dtype=gram.dtype),
-                                method=method, precision=precision)
+    system = gram + jnp.square(sigma) * jnp.eye(c, dtype=gram.dtype)
+    scale = None
+    if slots is not None:
+        scale = (jnp.trace(gram) + slots * jnp.square(sigma)) / slots
+    return cholesky_with_jitter(system, method=method, precision=precision, scale=scale)
 
 
 def dual_weights(chol, factor, rhs, precision=HIGHEST, solve: str = "xla") -> jax.Array:

@@ -253,7 +253,8 @@ def build_learner(cfg: Config):
     name = cfg.algo.name
     if name == "kdpp":
         return make_learner(build_env(cfg), cfg.kdpp, precision, dtype, mesh=build_mesh(cfg),
-                            solve=cfg.run.triangular_solve, factor=cfg.run.cholesky)
+                            solve=cfg.run.triangular_solve, factor=cfg.run.cholesky,
+                            num_block_sizes=cfg.algo.num_block_sizes)
     from kdpp_jax.baselines import make_baseline
 
     if build_mesh(cfg) is not None:

@@ -18,13 +18,7 @@ from kdpp_jax.baselines import (
     grid_feature_count,
     make_baseline,
 )
-from kdpp_jax.baselines.dpp_linear import (
-    dpp_dual_system,
-    dual_kernel_matvec,
-    leading_block_sizes,
-    ridge_dual_solve,
-    solve_leading_block,
-)
+from kdpp_jax.baselines.dpp_linear import dpp_dual_system, dual_kernel_matvec, ridge_dual_solve
 from kdpp_jax.baselines.features import (
     action_rbf_grid,
     action_table_gram,
@@ -43,6 +37,7 @@ from kdpp_jax.baselines.lspi import (
     lstdq_dual_system,
     solve_klspi_weights,
 )
+from kdpp_jax.blocks import leading_block_sizes, leading_slots, solve_leading_block
 from kdpp_jax.platform import batched_lapack_can_deadlock
 from kdpp_jax.config import AlgoConfig
 from kdpp_jax.dictionary import empty_dictionary
@@ -428,7 +423,7 @@ def test_klspi_at_gamma_zero_is_kdpp_regression(x64, rng):
 def test_klspi_on_the_leading_slots_equals_the_whole_dictionary(x64, rng):
     """KLSPI's policy iteration and residual on a dictionary's first 32 of 64 slots (its 20
     points) equal those on all 64, whatever the seeds' batching."""
-    from kdpp_jax.baselines.lspi import kernel_bellman_residual, leading_slots
+    from kdpp_jax.baselines.lspi import kernel_bellman_residual
 
     store, _, _, _, _ = random_problem(rng, n=20, capacity=32)
     params = KernelParams(jnp.float64(0.7), jnp.float64(0.9))

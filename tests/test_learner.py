@@ -94,6 +94,41 @@ def test_capacity_does_not_change_learning(x64):
         np.testing.assert_allclose(a["test_return"], b["test_return"], rtol=1e-9)
 
 
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_regression_on_the_leading_block_equals_the_whole_capacity(dtype):
+    """The regression on the smallest leading block of dictionary slots holding the points gives
+    the whole capacity's result (the slots past the count are padding), while the count passes
+    through several block sizes; alpha and P P^T past the block are zero."""
+    cfg = LearnerConfig(**dict(SMALL, max_iterations=3))
+    dt = jnp.dtype(dtype)
+    with jax.enable_x64(dt == jnp.float64):
+        whole = make_learner(PlanarArm(2), cfg, dtype=dt, num_block_sizes=1)
+        assert whole.block_sizes == (256,)
+        s1, m1 = run(whole, 3)
+        counts = [int(m["dictionary_size"]) for m in m1]
+        # set here, not left to the platform (the whole capacity where seeds are vmapped): each
+        # regression on its own block, the first with no padding slot, the others with 3 and 1
+        blocks = make_learner(PlanarArm(2), cfg, dtype=dt)
+        blocks.block_sizes = (counts[0], counts[1] + 3, counts[2] + 1, 256)
+        assert counts[0] < counts[1] < counts[2] < 200, counts
+        s2, m2 = run(blocks, 3)
+        assert [int(m["dictionary_size"]) for m in m2] == counts
+        m = counts[-1]
+        tol = 1e-10 if dt == jnp.float64 else 2e-4
+        np.testing.assert_allclose(s2.gram, s1.gram, rtol=tol, atol=tol * float(
+            jnp.abs(s1.gram).max()))
+        assert not np.any(np.asarray(s2.alpha[m:])) and not np.any(np.asarray(s2.gram[m:]))
+        obs = s1.samples.obs[: int(s1.samples.count)]
+        psi = [lr.preferences_fn(s.dictionary, s.alpha, s.hyper.kernel)(obs)
+               for lr, s in ((whole, s1), (blocks, s2))]
+        scale = float(jnp.abs(psi[0]).max())
+        np.testing.assert_allclose(psi[1], psi[0], rtol=0, atol=(1e-8 if tol < 1e-6 else 1e-2)
+                                   * scale)
+        for a, b in zip(m1, m2):
+            np.testing.assert_allclose(b["test_return"], a["test_return"], rtol=tol ** 0.5)
+            assert bool(b["solve_ok"]) and bool(b["targets_finite"])
+
+
 def test_full_dictionary_keeps_running_and_says_so():
     cfg = LearnerConfig(**dict(SMALL, dictionary_capacity=90, state_length_scale=0.2))
     state, metrics = run(make_learner(PlanarArm(2), cfg), 3)

@@ -7,6 +7,7 @@ from kdpp_jax.kernels import KernelParams
 from kdpp_jax.regression import (
     add_normal_equations,
     cholesky_with_jitter,
+    factor_system,
     normal_equations,
     solve_dual_weights,
     subset_of_regressors_solve,
@@ -85,6 +86,23 @@ def test_cholesky_jitter_escalates_on_failure():
     assert bool(jnp.all(jnp.isfinite(chol)))
     chol, info = cholesky_with_jitter(jnp.eye(3) * 2.0)
     assert bool(info.ok) and float(info.jitter) == 0.0
+
+
+def test_factor_of_a_leading_block_takes_the_whole_systems_jitter(x64):
+    """A gram that needs jitter, padded with zeros to a capacity of 12: the factor of its
+    leading 5 x 5 block with ``slots = 12`` is the whole factor's leading block, jitter included;
+    with the block's own mean diagonal the jitter differs."""
+    v = jnp.arange(1.0, 6.0)
+    gram = jnp.outer(v, v) - 1e-3 * jnp.eye(5)
+    full = jnp.zeros((12, 12)).at[:5, :5].set(gram)
+    sigma = 1e-4
+    chol_full, info_full = factor_system(full, sigma)
+    chol_block, info_block = factor_system(gram, sigma, slots=12)
+    assert bool(info_full.ok) and float(info_full.jitter) > 0
+    np.testing.assert_allclose(float(info_block.jitter), float(info_full.jitter), rtol=1e-13)
+    np.testing.assert_allclose(chol_block, chol_full[:5, :5], rtol=1e-12, atol=1e-15)
+    _, info_own = factor_system(gram, sigma)
+    assert abs(float(info_own.jitter) / float(info_full.jitter) - 1) > 0.1
 
 
 def test_fit_residual_from_normal_equations(x64, rng):

@@ -29,7 +29,7 @@ dictionary:
 
 The padded rows and columns of the system are the identity and their targets 0, so c = 0 there,
 and the solve runs on the smallest static leading block that holds the stored samples
-(:func:`solve_leading_block`, ``algo.num_block_sizes``). A non-finite target or a failed solve keeps
+(:func:`kdpp_jax.blocks.solve_leading_block`, ``algo.num_block_sizes``). A non-finite target or a failed solve keeps
 the whole previous state (as KDPP).
 
 ``seed_batching = "map"``: the N x N temporaries are GBs per seed on the real configs, so seeds run
@@ -57,6 +57,7 @@ from kdpp_jax.baselines.features import (
     state_rbf_grid,
     store_state_kernel,
 )
+from kdpp_jax.blocks import leading_block_sizes, solve_leading_block
 from kdpp_jax.dpp import boltzmann_entropy, dpp_target, entropy_sample
 from kdpp_jax.kernels import HIGHEST
 from kdpp_jax.learner import Hyperparameters, LearnerConfig
@@ -219,63 +220,6 @@ def ridge_dual_solve(system, y, jitter_scale=None) -> tuple[jax.Array, SolveInfo
     of ``jitter_scale``, by default the system's mean diagonal)."""
     chol, info = cholesky_with_jitter(system, scale=jitter_scale)
     return cho_solve((chol, True), y), info
-
-
-def leading_block_sizes(capacity: int, unit: int, num_sizes: int) -> tuple[int, ...]:
-    """Static sizes ``k_1 < ... < k_B = capacity`` (multiples of ``unit``: whole chunks of the
-    store, say) of the leading block that a solve runs on, about ``capacity / num_sizes`` apart;
-    ``num_sizes = 1`` gives ``(capacity,)``.
-
-    The store fills from row 0, so with T iterations of equal batches iteration t needs only the
-    leading ``t / T`` of the capacity; O(N^3) solves over those blocks cost about
-    ``(1 / B) sum_j (j / B)^3`` of the full ones over a run (0.32 for B = 8 sizes, 1/4 as B
-    grows)."""
-    if capacity % unit:
-        raise ValueError(f"capacity {capacity} is not a multiple of {unit}")
-    if num_sizes < 1:
-        raise ValueError(f"num_sizes must be >= 1, got {num_sizes}")
-    units = capacity // unit
-    steps = {-(-units * j // num_sizes) for j in range(1, num_sizes + 1)}
-    return tuple(sorted(unit * max(1, s) for s in steps))
-
-
-def on_leading_block(run_at: Callable, count, sizes: tuple[int, ...]):
-    """``run_at(k)`` for the smallest ``k`` in ``sizes`` with ``k >= count``.
-
-    ``jax.lax.switch`` over the static sizes: it runs one branch when ``count`` is not batched
-    (seeds under ``lax.map``, as the dual learners run them); under ``vmap`` it would run every
-    size, so correct but not cheaper. Every branch must return the same shapes."""
-    if not sizes or list(sizes) != sorted(set(sizes)):
-        raise ValueError(f"sizes {sizes} must increase strictly")
-    if len(sizes) == 1:
-        return run_at(sizes[0])
-    index = jnp.searchsorted(jnp.asarray(sizes, jnp.int32), count.astype(jnp.int32), side="left")
-    return jax.lax.switch(jnp.minimum(index, len(sizes) - 1),
-                          [functools.partial(run_at, k) for k in sizes])
-
-
-def solve_leading_block(solve: Callable, system, rhs, count, sizes: tuple[int, ...]):
-    """``solve`` on the smallest leading ``k x k`` block of ``system`` (``k`` in ``sizes``) that
-    holds the ``count`` stored samples; the solution is padded back to the capacity with zeros
-    (:func:`on_leading_block`).
-
-    Exact: the rows and columns at and past ``count`` are the identity with right-hand side 0,
-    so they decouple from the stored ones and their solution is 0 in any block that contains
-    them. ``solve(system, rhs) -> (x, aux)``, with ``aux``'s shapes independent of the size. A
-    jitter escalation inside ``solve`` must take its scale from the whole system (as
-    :class:`DppLinearLearner` passes it): the block's own mean diagonal would count the padding's
-    ones differently, and the jittered padding still decouples."""
-    n = system.shape[0]
-    if not sizes or sizes[-1] != n:
-        raise ValueError(f"sizes {sizes} must end at the capacity {n}")
-
-    def run_at(k):
-        if k == n:
-            return solve(system, rhs)
-        x, aux = solve(system[:k, :k], rhs[:k])
-        return jnp.pad(x, (0, n - k)), aux
-
-    return on_leading_block(run_at, count, sizes)
 
 
 def dual_kernel_matvec(store: SampleStore, c, state_kernel: Callable, action_table, chunk_size: int,

@@ -70,13 +70,16 @@ from kdpp_jax.baselines.dpp_linear import (
     filled_chunks,
     iteration_metrics,
     keep_state_on_fault,
-    leading_block_sizes,
-    on_leading_block,
     samples_finite,
-    solve_leading_block,
     store_chunk,
 )
 from kdpp_jax.baselines.features import dual_action_weights, dual_preferences
+from kdpp_jax.blocks import (
+    leading_block_sizes,
+    leading_slots,
+    on_leading_block,
+    solve_leading_block,
+)
 from kdpp_jax.dictionary import Dictionary, dictionary_kernel, empty_dictionary, grow_dictionary
 from kdpp_jax.kernels import HIGHEST, KernelParams
 from kdpp_jax.learner import Hyperparameters, LearnerConfig
@@ -148,7 +151,7 @@ def lspi_dual_policy_iteration(store: SampleStore, c, state_kernel: Callable, ac
 
     A non-finite solution stops the update (c stays at the last finite one). Returns
     ``(c, all solutions finite, all systems finite)``. ``block_sizes``: the static sizes of the
-    leading block the LU solve runs on (:func:`~kdpp_jax.baselines.dpp_linear.solve_leading_block`;
+    leading block the LU solve runs on (:func:`~kdpp_jax.blocks.solve_leading_block`;
     default: the whole capacity)."""
     sizes = (store.capacity,) if block_sizes is None else tuple(block_sizes)
 
@@ -315,15 +318,6 @@ def klspi_normal_equations(d: Dictionary, store: SampleStore, action_codes, para
         rhs = solve_triangular(d.chol, rhs, lower=True)
     finite = jnp.all(jnp.isfinite(gram)) & jnp.all(jnp.isfinite(rhs))
     return LstdEquations(gram, rhs), finite
-
-
-def leading_slots(d: Dictionary, k: int) -> Dictionary:
-    """The dictionary's first ``k >= count`` slots: the same points, and the leading ``k x k``
-    block of its factor is the factor of the leading block of ``K_MM`` (lower triangular), so
-    every product over the dictionary is unchanged (the slots past ``count`` are padding)."""
-    if k == d.capacity:
-        return d
-    return Dictionary(d.states[:k], d.actions[:k], d.chol[:k, :k], d.count)
 
 
 def solve_klspi_weights(chol, eqs: LstdEquations, ridge) -> jax.Array:

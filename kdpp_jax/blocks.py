@@ -1,0 +1,85 @@
+"""Static leading blocks of padded buffers: a computation over a buffer that fills from slot 0
+runs on the smallest of a few static sizes that holds what is stored, picked at run time by
+``jax.lax.switch`` (shapes stay static, XLA compiles one branch per size).
+
+Used for the N x N dual solves of DPP and LSPI (the sample store), KLSPI's fit and KDPP's
+regression (the dictionary). Exact where the padding decouples: identity rows and columns with
+zero right-hand sides, or dictionary slots past the count (zero kernel columns, identity factor).
+Only cheaper where the size index is not batched: under ``vmap`` a switch runs every branch.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
+from kdpp_jax.dictionary import Dictionary
+
+
+def leading_block_sizes(capacity: int, unit: int, num_sizes: int) -> tuple[int, ...]:
+    """Static sizes ``k_1 < ... < k_B = capacity`` (multiples of ``unit``: whole chunks of the
+    store, say) of the leading block that a solve runs on, about ``capacity / num_sizes`` apart;
+    ``num_sizes = 1`` gives ``(capacity,)``.
+
+    The store fills from row 0, so with T iterations of equal batches iteration t needs only the
+    leading ``t / T`` of the capacity; O(N^3) solves over those blocks cost about
+    ``(1 / B) sum_j (j / B)^3`` of the full ones over a run (0.32 for B = 8 sizes, 1/4 as B
+    grows)."""
+    if capacity % unit:
+        raise ValueError(f"capacity {capacity} is not a multiple of {unit}")
+    if num_sizes < 1:
+        raise ValueError(f"num_sizes must be >= 1, got {num_sizes}")
+    units = capacity // unit
+    steps = {-(-units * j // num_sizes) for j in range(1, num_sizes + 1)}
+    return tuple(sorted(unit * max(1, s) for s in steps))
+
+
+def on_leading_block(run_at: Callable, count, sizes: tuple[int, ...]):
+    """``run_at(k)`` for the smallest ``k`` in ``sizes`` with ``k >= count``.
+
+    ``jax.lax.switch`` over the static sizes: it runs one branch when ``count`` is not batched
+    (seeds under ``lax.map``, as the dual learners run them); under ``vmap`` it would run every
+    size, so correct but not cheaper. Every branch must return the same shapes."""
+    if not sizes or list(sizes) != sorted(set(sizes)):
+        raise ValueError(f"sizes {sizes} must increase strictly")
+    if len(sizes) == 1:
+        return run_at(sizes[0])
+    index = jnp.searchsorted(jnp.asarray(sizes, jnp.int32), count.astype(jnp.int32), side="left")
+    return jax.lax.switch(jnp.minimum(index, len(sizes) - 1),
+                          [functools.partial(run_at, k) for k in sizes])
+
+
+def solve_leading_block(solve: Callable, system, rhs, count, sizes: tuple[int, ...]):
+    """``solve`` on the smallest leading ``k x k`` block of ``system`` (``k`` in ``sizes``) that
+    holds the ``count`` stored samples; the solution is padded back to the capacity with zeros
+    (:func:`on_leading_block`).
+
+    Exact: the rows and columns at and past ``count`` are the identity with right-hand side 0,
+    so they decouple from the stored ones and their solution is 0 in any block that contains
+    them. ``solve(system, rhs) -> (x, aux)``, with ``aux``'s shapes independent of the size. A
+    jitter escalation inside ``solve`` must take its scale from the whole system (as
+    :class:`DppLinearLearner` passes it): the block's own mean diagonal would count the padding's
+    ones differently, and the jittered padding still decouples."""
+    n = system.shape[0]
+    if not sizes or sizes[-1] != n:
+        raise ValueError(f"sizes {sizes} must end at the capacity {n}")
+
+    def run_at(k):
+        if k == n:
+            return solve(system, rhs)
+        x, aux = solve(system[:k, :k], rhs[:k])
+        return jnp.pad(x, (0, n - k)), aux
+
+    return on_leading_block(run_at, count, sizes)
+
+
+def leading_slots(d: Dictionary, k: int) -> Dictionary:
+    """The dictionary's first ``k >= count`` slots: the same points, and the leading ``k x k``
+    block of its factor is the factor of the leading block of ``K_MM`` (lower triangular), so
+    every product over the dictionary is unchanged (the slots past ``count`` are padding)."""
+    if k == d.capacity:
+        return d
+    return Dictionary(d.states[:k], d.actions[:k], d.chol[:k, :k], d.count)
