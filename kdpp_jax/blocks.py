@@ -16,8 +16,6 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from kdpp_jax.dictionary import Dictionary
-
 
 def leading_block_sizes(capacity: int, unit: int, num_sizes: int) -> tuple[int, ...]:
     """Static sizes ``k_1 < ... < k_B = capacity`` (multiples of ``unit``: whole chunks of the
@@ -74,12 +72,3 @@ def solve_leading_block(solve: Callable, system, rhs, count, sizes: tuple[int, .
         return jnp.pad(x, (0, n - k)), aux
 
     return on_leading_block(run_at, count, sizes)
-
-
-def leading_slots(d: Dictionary, k: int) -> Dictionary:
-    """The dictionary's first ``k >= count`` slots: the same points, and the leading ``k x k``
-    block of its factor is the factor of the leading block of ``K_MM`` (lower triangular), so
-    every product over the dictionary is unchanged (the slots past ``count`` are padding)."""
-    if k == d.capacity:
-        return d
-    return Dictionary(d.states[:k], d.actions[:k], d.chol[:k, :k], d.count)

@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.scipy.linalg import solve_triangular
 
+from kdpp_jax.blocks import on_leading_block
 from kdpp_jax.kernels import HIGHEST, KernelParams, product_gram
 from kdpp_jax.linalg import lower_solve
 
@@ -49,6 +50,15 @@ class Dictionary(NamedTuple):
     @property
     def mask(self) -> jax.Array:
         return jnp.arange(self.capacity) < self.count
+
+
+def leading_slots(d: Dictionary, k: int) -> Dictionary:
+    """The dictionary's first ``k >= count`` slots: the same points, and the leading ``k x k``
+    block of its factor is the factor of the leading block of ``K_MM`` (lower triangular), so
+    every product over the dictionary is unchanged (the slots past ``count`` are padding)."""
+    if k == d.capacity:
+        return d
+    return Dictionary(d.states[:k], d.actions[:k], d.chol[:k, :k], d.count)
 
 
 class GrowthInfo(NamedTuple):
@@ -227,6 +237,7 @@ def grow_dictionary(
     block: int = GROWTH_BLOCK,
     inner: str | None = None,
     solve: str = "xla",
+    block_sizes: tuple[int, ...] | None = None,
 ) -> tuple[Dictionary, GrowthInfo]:
     """Algorithm 1 lines 7-15: offers samples to the dictionary in order.
 
@@ -261,6 +272,10 @@ def grow_dictionary(
         ``"xla"`` (elsewhere) for the in-block pass; ``"interpret"`` runs the Pallas kernel in
         the interpreter (tests).
       solve: the form of the triangular solve against the factor (:mod:`kdpp_jax.linalg`).
+      block_sizes: static sizes (increasing, the last the capacity) of the leading block of slots
+        that step 1 runs on, the smallest holding the points at the start
+        (:func:`kdpp_jax.blocks.on_leading_block`; exact, the slots past the count are padding
+        and their rows of ``P0`` zero); None: the whole capacity.
     Returns:
       The grown dictionary and a :class:`GrowthInfo`.
     """
@@ -273,8 +288,16 @@ def grow_dictionary(
     dtype = d.chol.dtype
     b, c = s.shape[0], d.capacity
     count0 = d.count
-    k0 = dictionary_kernel(d, s, a, params, precision)  # (B, C)
-    p0 = lower_solve(d.chol, k0.T, precision, solve)  # (C, B), zero rows past count0
+
+    def projection_at(k):  # P0 on the first k slots, zero below
+        dk = leading_slots(d, k)
+        p = lower_solve(dk.chol, dictionary_kernel(dk, s, a, params, precision).T, precision, solve)
+        return jnp.pad(p, ((0, c - k), (0, 0)))
+
+    sizes = (c,) if block_sizes is None else tuple(block_sizes)
+    if sizes[-1] != c:
+        raise ValueError(f"block_sizes {sizes} must end at the capacity {c}")
+    p0 = on_leading_block(projection_at, count0, sizes)  # (C, B), zero rows past count0
     novelty0 = 1.0 - jnp.sum(p0 * p0, axis=0)
     survive = valid & ((novelty0 > tol) | (count0 == 0))
     # survivors first, in order; padded to whole blocks with candidates that are never offered

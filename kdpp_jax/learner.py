@@ -28,8 +28,8 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from kdpp_jax.blocks import leading_block_sizes, leading_slots, on_leading_block
-from kdpp_jax.dictionary import Dictionary, empty_dictionary, grow_dictionary
+from kdpp_jax.blocks import leading_block_sizes, on_leading_block
+from kdpp_jax.dictionary import Dictionary, empty_dictionary, grow_dictionary, leading_slots
 from kdpp_jax.dpp import boltzmann_entropy, dpp_target, entropy_sample
 from kdpp_jax.gram import (
     extend_gram,
@@ -234,11 +234,12 @@ class Learner:
     mesh nothing of this is traced, so one device costs nothing extra.
 
     Where seeds run one after another (``seed_batching == "map"``, no mesh), the regression
-    (lines 16-20) runs on the smallest of ``num_block_sizes`` static leading blocks of the
-    dictionary's slots that holds its points (:func:`kdpp_jax.blocks.on_leading_block`): the
-    slots past the count are padding (zero kernel columns, identity factor, ``alpha = 0``), so
-    the result is the whole capacity's up to rounding (tested), at the cost of the points held.
-    Under ``vmap`` a switch runs every size, so there it keeps the whole capacity.
+    (lines 16-20) and the growth's batched novelty pass run on the smallest of
+    ``num_block_sizes`` static leading blocks of the dictionary's slots that holds its points
+    (:func:`kdpp_jax.blocks.on_leading_block`): the slots past the count are padding (zero
+    kernel columns, identity factor, ``alpha = 0``), so the result is the whole capacity's up to
+    rounding (tested), at the cost of the points held. Under ``vmap`` a switch runs every size,
+    so there it keeps the whole capacity.
     """
 
     def __init__(self, env: Any, config: LearnerConfig, precision=HIGHEST, dtype=jnp.float32,
@@ -414,6 +415,8 @@ class Learner:
         slots that holds ``d``'s points (the old dictionary's too: it is a prefix), its alpha and
         ``P P^T`` padded back to the capacity with zeros (what they are there)."""
         cap = d.capacity
+        if self.block_sizes[-1] != cap:
+            raise ValueError(f"block_sizes {self.block_sizes} must end at the capacity {cap}")
 
         def run_at(k):
             if k == cap:
@@ -501,7 +504,7 @@ class Learner:
         # Lines 7-15: grow the dictionary in sample order.
         d, growth = grow_dictionary(
             d, flat.obs, self.action_codes[flat.action], jnp.ones(flat.action.shape, bool),
-            params, h.tol, h.jitter, prec, solve=self.solve,
+            params, h.tol, h.jitter, prec, solve=self.solve, block_sizes=self.block_sizes,
         )
         samples, dropped = self.store_samples(state.samples, local)
 

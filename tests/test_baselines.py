@@ -37,7 +37,8 @@ from kdpp_jax.baselines.lspi import (
     lstdq_dual_system,
     solve_klspi_weights,
 )
-from kdpp_jax.blocks import leading_block_sizes, leading_slots, solve_leading_block
+from kdpp_jax.blocks import leading_block_sizes, solve_leading_block
+from kdpp_jax.dictionary import leading_slots
 from kdpp_jax.platform import batched_lapack_can_deadlock
 from kdpp_jax.config import AlgoConfig
 from kdpp_jax.dictionary import empty_dictionary

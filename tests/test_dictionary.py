@@ -69,6 +69,28 @@ def test_growth_in_two_batches_equals_one(x64, rng):
     np.testing.assert_allclose(one.chol, two.chol, atol=1e-12)
 
 
+def test_growth_prefilter_on_the_leading_block_equals_the_whole_capacity(x64, rng):
+    """Step 1 of the growth on the smallest leading block holding the points: the same points
+    and factor as over the whole capacity, in batches that start empty (count 0), at a block's
+    size exactly and between sizes."""
+    s, a = candidates(rng, 200)
+    sizes = (16, 30, 48, 64, 128, 200)  # starts 0, 30 (a size exactly), 56, 74 here
+    whole = blocks = empty_dictionary(200, 3, 2, jnp.float64)
+    grow = jax.jit(grow_dictionary, static_argnames=("block_sizes",))
+    starts = []
+    for part in (slice(0, 30), slice(30, 60), slice(60, 110), slice(110, None)):
+        ok = jnp.ones(len(s[part]), bool)
+        starts.append(int(blocks.count))
+        whole, _ = grow(whole, s[part], a[part], ok, PARAMS, 1e-3, 1e-8)
+        blocks, info = grow(blocks, s[part], a[part], ok, PARAMS, 1e-3, 1e-8, block_sizes=sizes)
+        assert int(blocks.count) == int(whole.count)
+        np.testing.assert_allclose(blocks.chol, whole.chol, rtol=0, atol=1e-13)
+        np.testing.assert_allclose(blocks.states, whole.states, rtol=0, atol=0)
+    assert starts[0] == 0 and len({min(k for k in sizes if k >= c) for c in starts}) >= 3, starts
+    with pytest.raises(ValueError, match="end at the capacity"):
+        grow_dictionary(whole, s[:5], a[:5], jnp.ones(5, bool), PARAMS, 1e-3, block_sizes=(16, 64))
+
+
 def test_novelty_matches_eq19(x64, rng, maybe_jit):
     s, a = candidates(rng, 40)
     d, _ = jit_grow(empty_dictionary(64, 3, 2, jnp.float64), s[:20], a[:20],

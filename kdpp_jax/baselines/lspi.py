@@ -74,13 +74,14 @@ from kdpp_jax.baselines.dpp_linear import (
     store_chunk,
 )
 from kdpp_jax.baselines.features import dual_action_weights, dual_preferences
-from kdpp_jax.blocks import (
-    leading_block_sizes,
+from kdpp_jax.blocks import leading_block_sizes, on_leading_block, solve_leading_block
+from kdpp_jax.dictionary import (
+    Dictionary,
+    dictionary_kernel,
+    empty_dictionary,
+    grow_dictionary,
     leading_slots,
-    on_leading_block,
-    solve_leading_block,
 )
-from kdpp_jax.dictionary import Dictionary, dictionary_kernel, empty_dictionary, grow_dictionary
 from kdpp_jax.kernels import HIGHEST, KernelParams
 from kdpp_jax.learner import Hyperparameters, LearnerConfig
 from kdpp_jax.platform import batched_lapack_can_deadlock
@@ -408,7 +409,7 @@ class KlspiLearner(BaselineLearner):
                                    c.steps_per_trajectory, self.dtype)
         d, growth = grow_dictionary(d, flat.obs, self.action_codes[flat.action],
                                     jnp.ones(flat.action.shape, bool), params, h.tol, h.jitter,
-                                    prec)
+                                    prec, block_sizes=self.block_sizes)
         samples, dropped = append_samples(state.samples, flat)
         # new dictionary slots carry w = 0, so Q_t is unchanged by the growth
 
