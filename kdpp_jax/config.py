@@ -85,8 +85,8 @@ class AlgoConfig:
     max_dual_gb: float = 40.0
     #: how many leading-block sizes (up to the capacity) the N x N dual solve (DPP, LSPI), or
     #: KLSPI's fit and KDPP's regression on the dictionary, pick from: the smallest that holds
-    #: every stored sample or dictionary point; 1: always the whole capacity. KLSPI and KDPP use
-    #: it only where seeds run one after another (a switch under vmap runs every size)
+    #: every stored sample or dictionary point (vmapped seeds: the largest of theirs); 1: always
+    #: the whole capacity
     num_block_sizes: int = 8
 
 

@@ -233,13 +233,14 @@ class Learner:
     The result is the single-device one up to the order of floating-point sums (tested). Without a
     mesh nothing of this is traced, so one device costs nothing extra.
 
-    Where seeds run one after another (``seed_batching == "map"``, no mesh), the regression
-    (lines 16-20) and the growth's batched novelty pass run on the smallest of
-    ``num_block_sizes`` static leading blocks of the dictionary's slots that holds its points
-    (:func:`kdpp_jax.blocks.on_leading_block`): the slots past the count are padding (zero
-    kernel columns, identity factor, ``alpha = 0``), so the result is the whole capacity's up to
-    rounding (tested), at the cost of the points held. Under ``vmap`` a switch runs every size,
-    so there it keeps the whole capacity.
+    Without a mesh, the regression (lines 16-20) and the growth's batched novelty pass run on
+    the smallest of ``num_block_sizes`` static leading blocks of the dictionary's slots that
+    holds its points (:func:`kdpp_jax.blocks.on_leading_block`): the slots past the count are
+    padding (zero kernel columns, identity factor, ``alpha = 0``), so the result is the whole
+    capacity's up to rounding (tested), at the cost of the points held. Seeds vmapped by
+    :func:`kdpp_jax.train.seed_batched` (axis :data:`kdpp_jax.blocks.SEED_AXIS`) share the block
+    that holds the largest of their dictionaries; under a ``vmap`` without that name the whole
+    capacity is used.
     """
 
     def __init__(self, env: Any, config: LearnerConfig, precision=HIGHEST, dtype=jnp.float32,
@@ -270,7 +271,7 @@ class Learner:
         cap = int(config.dictionary_capacity)
         #: static dictionary sizes the regression runs on (see the class docstring)
         self.block_sizes = (leading_block_sizes(cap, math.gcd(cap, 32), num_block_sizes)
-                            if mesh is None and self.seed_batching == "map" else (cap,))
+                            if mesh is None else (cap,))
 
     def init(self, **hyper_overrides) -> LearnerState:
         """The state before iteration 0; keyword arguments override hyperparameters."""

@@ -122,9 +122,13 @@ def seed_batched(learner, fn):
     seed, and KDPP on a mesh spreads each seed's iteration over the devices."""
     import jax
 
+    from kdpp_jax.blocks import SEED_AXIS
+
     if getattr(learner, "seed_batching", "vmap") == "map":
         return jax.jit(lambda *args: jax.lax.map(lambda x: fn(*x), args))
-    return jax.jit(jax.vmap(fn))
+    # the axis name lets the leading-block switches pick one size for the batch
+    # (kdpp_jax.blocks.on_leading_block)
+    return jax.jit(jax.vmap(fn, axis_name=SEED_AXIS))
 
 
 class DoesNotFit(Exception):

@@ -235,7 +235,8 @@ def test_solve_on_the_leading_block_equals_the_whole_solve(x64, rng, symmetric):
 
 def test_leading_block_solve_with_jitter_and_under_vmap(x64, rng):
     """A stored block that needs jitter (indefinite by 1e-3): with the whole system's jitter scale
-    the block solve equals the whole jittered solve; vmapped (every branch runs, selected) too."""
+    the block solve equals the whole jittered solve; vmapped (without the seed axis: the whole
+    capacity) too."""
     capacity, count, sizes = 48, 20, (16, 24, 40, 48)
     b = rng.normal(size=(count, 5))
     system = np.eye(capacity)

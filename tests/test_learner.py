@@ -7,6 +7,8 @@ import pytest
 
 from envs.arm import PlanarArm, end_effector
 from kdpp_jax.learner import LearnerConfig, make_learner
+from kdpp_jax.platform import batched_lapack_can_deadlock
+from kdpp_jax.train import seed_batched, stack_states
 from kdpp_jax.samples import append_samples, empty_store
 from kdpp_jax.rollout import Transitions
 
@@ -127,6 +129,30 @@ def test_regression_on_the_leading_block_equals_the_whole_capacity(dtype):
         for a, b in zip(m1, m2):
             np.testing.assert_allclose(b["test_return"], a["test_return"], rtol=tol ** 0.5)
             assert bool(b["solve_ok"]) and bool(b["targets_finite"])
+
+
+@pytest.mark.skipif(batched_lapack_can_deadlock(),
+                    reason="vmapped LAPACK can hang on this CPU (kdpp_jax.platform); run on a GPU")
+def test_vmapped_seeds_share_the_block_of_the_largest_dictionary(x64):
+    """Seeds vmapped as kdpp-train batches them (the seed axis): their regressions run on the
+    block that holds the largest dictionary, with the results of the whole capacity."""
+    cfg = LearnerConfig(**dict(SMALL, max_iterations=3))
+    keys = jax.random.split(jax.random.PRNGKey(3), 3)
+    out = []
+    for n in (1, 8):
+        learner = make_learner(PlanarArm(2), cfg, dtype=jnp.float64, num_block_sizes=n)
+        assert learner.seed_batching == "vmap" and len(learner.block_sizes) == n
+        step = seed_batched(learner, learner.iteration)
+        state = stack_states([learner.init() for _ in range(3)])
+        for t in range(3):
+            state, m = step(state, jax.vmap(lambda k: jax.random.fold_in(k, t))(keys))
+        out.append((state, jax.device_get(m)))
+    (s1, m1), (s8, m8) = out
+    np.testing.assert_array_equal(m8["dictionary_size"], m1["dictionary_size"])
+    assert int(jnp.max(s8.dictionary.count)) < 192  # below the capacity's last block
+    np.testing.assert_allclose(s8.gram, s1.gram, rtol=1e-10, atol=1e-10 * float(
+        jnp.abs(s1.gram).max()))
+    np.testing.assert_allclose(m8["test_return"], m1["test_return"], rtol=1e-6)
 
 
 def test_full_dictionary_keeps_running_and_says_so():

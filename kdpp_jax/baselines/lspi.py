@@ -375,10 +375,9 @@ class KlspiLearner(BaselineLearner):
         cap = int(config.dictionary_capacity)
         self.feature_count = cap
         #: static dictionary sizes the fit runs on (the smallest holding every point; exact, as
-        #: the slots past the count are padding). Only where seeds are mapped: under ``vmap``
-        #: the switch would run every size, so there the fit takes the whole capacity.
-        self.block_sizes = (leading_block_sizes(cap, math.gcd(cap, 32), algo.num_block_sizes)
-                            if self.seed_batching == "map" else (cap,))
+        #: the slots past the count are padding); vmapped seeds share the one that holds the
+        #: largest dictionary (:func:`kdpp_jax.blocks.on_leading_block`)
+        self.block_sizes = leading_block_sizes(cap, math.gcd(cap, 32), algo.num_block_sizes)
 
     def init(self, **hyper_overrides) -> KlspiState:
         c = self.config
