@@ -189,7 +189,8 @@ def run_subprocess(argv, out, err, timeout, grace):
         except (subprocess.TimeoutExpired, KeyboardInterrupt):
             proc.kill()
             proc.wait()
-            return None, f"{reason}; killed {grace:g} s later (no checkpoint of the last iterations)"
+            return None, (f"{reason}; killed {grace:g} s later "
+                          "(no checkpoint of the last iterations)")
     finally:
         if proc.poll() is None:
             proc.kill()

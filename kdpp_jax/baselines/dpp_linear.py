@@ -29,8 +29,8 @@ dictionary:
 
 The padded rows and columns of the system are the identity and their targets 0, so c = 0 there,
 and the solve runs on the smallest static leading block that holds the stored samples
-(:func:`kdpp_jax.blocks.solve_leading_block`, ``algo.num_block_sizes``). A non-finite target or a failed solve keeps
-the whole previous state (as KDPP).
+(:func:`kdpp_jax.blocks.solve_leading_block`, ``algo.num_block_sizes``). A non-finite target or a
+failed solve keeps the whole previous state (as KDPP).
 
 ``seed_batching = "map"``: the N x N temporaries are GBs per seed on the real configs, so seeds run
 one after another inside one program (``jax.lax.map``), never vmapped side by side.
