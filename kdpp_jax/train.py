@@ -323,7 +323,8 @@ def train(cfg: Config, out_dir: Path, label: str | None = "kdpp", quiet: bool = 
 
     A checkpoint is saved to ``out_dir`` after every ``checkpoint_every`` iterations (1: every
     one, the default; 0: only on a signal), and always at the last iteration. With ``resume``,
-    training continues from the newest good checkpoint there (:func:`kdpp_jax.checkpoint.load_latest_checkpoint`; a
+    training continues from the newest good checkpoint there
+    (:func:`kdpp_jax.checkpoint.load_latest_checkpoint`; a
     config mismatch raises :class:`ConfigError` unless ``force``). SIGINT (Ctrl-C) or SIGTERM (what
     a batch scheduler or ``timeout`` sends at a time limit) stops training after the iteration in
     progress, with its checkpoint saved, by raising :class:`Interrupted`; a second one stops it at
