@@ -15,6 +15,7 @@ is used.
 from __future__ import annotations
 
 import functools
+import math
 from typing import Callable
 
 import jax
@@ -27,6 +28,10 @@ except ImportError:  # pragma: no cover - a jax without it: indices are taken as
 
 #: the ``vmap`` axis name of a batch of independent learners (seeds, hyperparameter settings)
 SEED_AXIS = "seeds"
+
+#: dictionaries below this capacity keep one size: their whole capacity costs little, and every
+#: size is one more compiled branch (the learners' :func:`dictionary_block_sizes`)
+MIN_BLOCKED_CAPACITY = 1024
 
 
 def leading_block_sizes(capacity: int, unit: int, num_sizes: int) -> tuple[int, ...]:
@@ -45,6 +50,15 @@ def leading_block_sizes(capacity: int, unit: int, num_sizes: int) -> tuple[int, 
     units = capacity // unit
     steps = {-(-units * j // num_sizes) for j in range(1, num_sizes + 1)}
     return tuple(sorted(unit * max(1, s) for s in steps))
+
+
+def dictionary_block_sizes(capacity: int, num_sizes: int) -> tuple[int, ...]:
+    """The leading-block sizes of a dictionary of ``capacity`` slots (KDPP's regression and
+    novelty pass, KLSPI's fit): multiples of gcd(capacity, 32), ``num_sizes`` of them, or the
+    whole capacity alone below :data:`MIN_BLOCKED_CAPACITY`."""
+    if capacity < MIN_BLOCKED_CAPACITY:
+        return (capacity,)
+    return leading_block_sizes(capacity, math.gcd(capacity, 32), num_sizes)
 
 
 def batch_max(x, axis_name: str = SEED_AXIS):

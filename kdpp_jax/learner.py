@@ -22,13 +22,12 @@ non-finite target or a failed solve leaves the previous alpha in place and is fl
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-from kdpp_jax.blocks import leading_block_sizes, on_leading_block
+from kdpp_jax.blocks import dictionary_block_sizes, on_leading_block
 from kdpp_jax.dictionary import Dictionary, empty_dictionary, grow_dictionary, leading_slots
 from kdpp_jax.dpp import boltzmann_entropy, dpp_target, entropy_sample
 from kdpp_jax.gram import (
@@ -270,8 +269,7 @@ class Learner:
         self.trace_count = 0
         cap = int(config.dictionary_capacity)
         #: static dictionary sizes the regression runs on (see the class docstring)
-        self.block_sizes = (leading_block_sizes(cap, math.gcd(cap, 32), num_block_sizes)
-                            if mesh is None else (cap,))
+        self.block_sizes = dictionary_block_sizes(cap, num_block_sizes) if mesh is None else (cap,)
 
     def init(self, **hyper_overrides) -> LearnerState:
         """The state before iteration 0; keyword arguments override hyperparameters."""

@@ -513,6 +513,9 @@ def baseline_runs():
         for name in ("dpp", "lspi", "klspi"):
             learner = make_baseline(name, PlanarArm(2), LearnerConfig(**TINY_KDPP), ALGO,
                                     dtype=jnp.float64)
+            if name == "klspi":  # 64 slots: below MIN_BLOCKED_CAPACITY, so set here
+                assert learner.block_sizes == (64,)
+                learner.block_sizes = (32, 64)
             step = jax.jit(learner.iteration)
             state = learner.init()
             states, metrics = [], []
@@ -556,12 +559,11 @@ def test_baseline_learners_end_to_end(name, baseline_runs, kdpp_first_iteration)
 @pytest.mark.parametrize("name", ["dpp", "lspi", "klspi"])
 def test_learners_equal_with_and_without_the_leading_block(baseline_runs, name):
     """DPP and LSPI with the default block sizes (their first iteration solves 32 of 64 rows),
-    KLSPI where seeds are mapped (its first fit uses 32 of 64 dictionary slots), against the
-    whole capacity every time: the same weights, the same metrics."""
+    KLSPI with sizes (32, 64) (its first fit and novelty pass use 32 of 64 dictionary slots),
+    against the whole capacity every time: the same weights, the same metrics."""
     whole = AlgoConfig(policy_iterations=2, num_block_sizes=1)
     learner, states, metrics = baseline_runs[name]
-    blocks = name != "klspi" or learner.seed_batching == "map"
-    assert learner.block_sizes == ((32, 64) if blocks else (64,))
+    assert learner.block_sizes == (32, 64)
     with enable_x64():
         other = make_baseline(name, PlanarArm(2), LearnerConfig(**TINY_KDPP), whole,
                               dtype=jnp.float64)

@@ -7,7 +7,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from kdpp_jax.blocks import SEED_AXIS, batch_max, on_leading_block
+from kdpp_jax.blocks import (
+    MIN_BLOCKED_CAPACITY,
+    SEED_AXIS,
+    batch_max,
+    dictionary_block_sizes,
+    on_leading_block,
+)
 
 SIZES = (4, 8, 12, 16)
 
@@ -57,3 +63,10 @@ def test_batch_max_is_the_batch_max_under_the_seed_axis_and_the_value_elsewhere(
 def test_sizes_must_increase():
     with pytest.raises(ValueError, match="increase strictly"):
         on_leading_block(lambda k: k, jnp.int32(1), (8, 4))
+
+
+def test_dictionary_block_sizes():
+    assert dictionary_block_sizes(256, 8) == (256,)  # below MIN_BLOCKED_CAPACITY: one size
+    assert dictionary_block_sizes(4096, 8) == tuple(512 * j for j in range(1, 9))
+    assert dictionary_block_sizes(6144, 8)[0] == 768 and dictionary_block_sizes(6144, 1) == (6144,)
+    assert dictionary_block_sizes(MIN_BLOCKED_CAPACITY, 4) == (256, 512, 768, 1024)

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from envs.arm import PlanarArm, end_effector
+from kdpp_jax.blocks import leading_block_sizes
 from kdpp_jax.learner import LearnerConfig, make_learner
 from kdpp_jax.platform import batched_lapack_can_deadlock
 from kdpp_jax.train import seed_batched, stack_states
@@ -141,7 +142,9 @@ def test_vmapped_seeds_share_the_block_of_the_largest_dictionary(x64):
     out = []
     for n in (1, 8):
         learner = make_learner(PlanarArm(2), cfg, dtype=jnp.float64, num_block_sizes=n)
-        assert learner.seed_batching == "vmap" and len(learner.block_sizes) == n
+        assert learner.seed_batching == "vmap"
+        if n > 1:  # 256 slots: below MIN_BLOCKED_CAPACITY, so set here
+            learner.block_sizes = leading_block_sizes(256, 32, n)
         step = seed_batched(learner, learner.iteration)
         state = stack_states([learner.init() for _ in range(3)])
         for t in range(3):

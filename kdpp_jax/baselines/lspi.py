@@ -54,7 +54,6 @@ backed-up targets. ``targets_finite`` and ``solve_ok`` say that every LSTD-Q sol
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -74,7 +73,7 @@ from kdpp_jax.baselines.dpp_linear import (
     store_chunk,
 )
 from kdpp_jax.baselines.features import dual_action_weights, dual_preferences
-from kdpp_jax.blocks import leading_block_sizes, on_leading_block, solve_leading_block
+from kdpp_jax.blocks import dictionary_block_sizes, on_leading_block, solve_leading_block
 from kdpp_jax.dictionary import (
     Dictionary,
     dictionary_kernel,
@@ -377,7 +376,7 @@ class KlspiLearner(BaselineLearner):
         #: static dictionary sizes the fit runs on (the smallest holding every point; exact, as
         #: the slots past the count are padding); vmapped seeds share the one that holds the
         #: largest dictionary (:func:`kdpp_jax.blocks.on_leading_block`)
-        self.block_sizes = leading_block_sizes(cap, math.gcd(cap, 32), algo.num_block_sizes)
+        self.block_sizes = dictionary_block_sizes(cap, algo.num_block_sizes)
 
     def init(self, **hyper_overrides) -> KlspiState:
         c = self.config
