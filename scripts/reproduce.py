@@ -165,7 +165,7 @@ def last_line(path: Path) -> str:
 def has_checkpoint(run_dir: Path) -> bool:
     from kdpp_jax.checkpoint import list_checkpoints
 
-    return bool(list_checkpoints(run_dir)) if run_dir.is_dir() else False
+    return bool(list_checkpoints(run_dir))
 
 
 def run_subprocess(argv, out, err, timeout, grace):
@@ -203,9 +203,10 @@ def run_combination(arm: Arm, algo: str, args, out_root: Path, resume: bool = Fa
     the earlier attempts' (each attempt's own is in ``attempts_s``)."""
     run_dir = out_root / f"{arm.name}-{algo}"
     run_dir.mkdir(parents=True, exist_ok=True)
-    earlier = read_json(run_dir / "reproduce.json") if resume else None
-    attempts = list((earlier or {}).get("attempts_s") or
-                    ([earlier["elapsed_s"]] if earlier and "elapsed_s" in earlier else []))
+    earlier = (read_json(run_dir / "reproduce.json") or {}) if resume else {}
+    attempts = list(earlier.get("attempts_s", []))
+    if not attempts and "elapsed_s" in earlier:  # one earlier attempt
+        attempts = [earlier["elapsed_s"]]
     for stale in ("summary.json", "reproduce.json"):  # never mistake an old result for this one
         (run_dir / stale).unlink(missing_ok=True)
     argv = train_command(arm, algo, args.seeds, run_dir, args.set, runnable=True, resume=resume)

@@ -178,6 +178,25 @@ def wait_for(path: Path, proc, timeout=240):
         time.sleep(0.002)
 
 
+def signal_after_first_checkpoint(tmp_path, sig, log_name):
+    """A run of TINY6 sent ``sig`` once its first checkpoint exists; returns its config, output
+    directory, exit code and log (which must hold no traceback)."""
+    cfg = write(tmp_path, TINY6)
+    out = tmp_path / "run"
+    proc, log = start([cfg, "--seeds", 2, "--out", out], out, log_name)
+    try:
+        wait_for(out / "ckpt-00001.npz", proc)
+        proc.send_signal(sig)
+        rc = proc.wait(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    log.seek(0)
+    text = log.read()
+    assert "Traceback" not in text
+    return cfg, out, rc, text
+
+
 def rows(out_dir):
     out = []
     for line in (out_dir / "metrics.jsonl").read_text().splitlines():
@@ -239,19 +258,8 @@ def test_killed_run_resumes_identically(tmp_path, reference):
 
 
 def test_sigint_saves_and_resumes(tmp_path, reference):
-    cfg = write(tmp_path, TINY6)
-    out = tmp_path / "run"
-    proc, log = start([cfg, "--seeds", 2, "--out", out], out, "sigint.log")
-    try:
-        wait_for(out / "ckpt-00001.npz", proc)
-        proc.send_signal(signal.SIGINT)
-        assert proc.wait(timeout=120) == 130
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    log.seek(0)
-    text = log.read()
-    assert "Traceback" not in text
+    cfg, out, rc, text = signal_after_first_checkpoint(tmp_path, signal.SIGINT, "sigint.log")
+    assert rc == 130
     m = re.search(r"^kdpp-train: interrupted at iteration (\d+); resume with: "
                   r"kdpp-train --resume (.+)$", text, re.M)
     assert m, text
@@ -273,19 +281,8 @@ def test_sigint_saves_and_resumes(tmp_path, reference):
 def test_sigterm_saves_like_sigint(tmp_path):
     """SIGTERM (a scheduler's time limit; scripts/reproduce.py's --timeout) stops after the
     iteration in progress with its checkpoint, exit code 143."""
-    cfg = write(tmp_path, TINY6)
-    out = tmp_path / "run"
-    proc, log = start([cfg, "--seeds", 2, "--out", out], out, "sigterm.log")
-    try:
-        wait_for(out / "ckpt-00001.npz", proc)
-        proc.send_signal(signal.SIGTERM)
-        assert proc.wait(timeout=120) == 143
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    log.seek(0)
-    text = log.read()
-    assert "Traceback" not in text
+    _, out, rc, text = signal_after_first_checkpoint(tmp_path, signal.SIGTERM, "sigterm.log")
+    assert rc == 143
     m = re.search(r"^kdpp-train: interrupted at iteration (\d+); resume with", text, re.M)
     assert m, text
     assert list_checkpoints(out)[-1][0] == int(m.group(1)) >= 1
