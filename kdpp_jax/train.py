@@ -115,20 +115,61 @@ def _jsonable(x):
     return v if math.isfinite(v) else None
 
 
-def seed_batched(learner, fn):
-    """``fn`` jitted over a leading seed axis of all its arguments, as ``kdpp-train`` batches
-    seeds: ``vmap``, or ``jax.lax.map`` (one seed after another inside the program) for a learner
-    whose ``seed_batching`` is ``"map"``: the DPP/LSPI baselines' N x N temporaries are GBs per
-    seed, and KDPP on a mesh spreads each seed's iteration over the devices."""
+def seed_batched(learner, fn, donate: bool = False):
+    """``fn(state, *rest) -> (new_state, metrics)`` jitted over a leading seed axis of all its
+    arguments, as ``kdpp-train`` batches seeds: ``vmap``, or one seed after another inside the
+    program (:func:`map_seeds_in_place`) for a learner whose ``seed_batching`` is ``"map"``: the
+    DPP/LSPI baselines' N x N temporaries are GBs per seed, and KDPP on a mesh spreads each seed's
+    iteration over the devices. ``donate``: the stacked state passed in is donated (its buffers may
+    hold the result; the caller must not use it again), so the mapped form needs no second copy
+    of every seed's state."""
     import jax
 
     from kdpp_jax.blocks import SEED_AXIS
 
+    donate_argnums = (0,) if donate else ()
     if getattr(learner, "seed_batching", "vmap") == "map":
-        return jax.jit(lambda *args: jax.lax.map(lambda x: fn(*x), args))
+        return jax.jit(map_seeds_in_place(fn), donate_argnums=donate_argnums)
     # the axis name lets the leading-block switches pick one size for the batch
     # (kdpp_jax.blocks.on_leading_block)
-    return jax.jit(jax.vmap(fn, axis_name=SEED_AXIS))
+    return jax.jit(jax.vmap(fn, axis_name=SEED_AXIS), donate_argnums=donate_argnums)
+
+
+def map_seeds_in_place(fn):
+    """``fn(state, *rest) -> (new_state, metrics)`` over the leading seed axis, one seed after
+    another (a ``fori_loop``), each seed's new state written over its old one in the stacked state.
+
+    Why not ``jax.lax.map``: it stacks its outputs into new buffers, so a program holds every
+    seed's state twice (measured by XLA's memory analysis of the 10-seed iteration of
+    ``configs/arm100.toml`` on the CPU: 29.0 GB, of which 11.7 GB the states in and 11.7 GB out;
+    donating the input does not help, ``lax.map`` still writes a new stack). Here the loop's carry
+    is the stacked state itself, updated one seed's slice at a time, so with the input donated it
+    is updated in place and the program holds the states once plus one seed's temporaries. The
+    seeds are independent: the result is that of ``lax.map`` (tested)."""
+    import jax
+    import jax.numpy as jnp
+
+    def seed(tree, i):
+        return jax.tree_util.tree_map(lambda x: jax.lax.dynamic_index_in_dim(x, i, 0, False), tree)
+
+    def put(stacked, i, tree):
+        return jax.tree_util.tree_map(
+            lambda s, x: jax.lax.dynamic_update_index_in_dim(s, x, i, 0), stacked, tree)
+
+    def mapped(state, *rest):
+        b = jax.tree_util.tree_leaves(state)[0].shape[0]
+        _, metrics_shape = jax.eval_shape(fn, seed(state, 0), *seed(rest, 0))
+        metrics = jax.tree_util.tree_map(lambda m: jnp.zeros((b, *m.shape), m.dtype),
+                                         metrics_shape)
+
+        def body(i, carry):
+            st, ms = carry
+            new, m = fn(seed(st, i), *seed(rest, i))
+            return put(st, i, new), put(ms, i, m)
+
+        return jax.lax.fori_loop(0, b, body, (state, metrics))
+
+    return mapped
 
 
 class DoesNotFit(Exception):
@@ -172,10 +213,13 @@ def run_batched(learner, state, seed_keys, max_iterations: int, on_iteration=Non
                 start_iteration: int = 0, success_at=None, after_iteration=None,
                 memory_limit: int | None = None):
     """Runs a batch of independent learners (leading axis B of ``state`` and ``seed_keys``) in one
-    vmapped, jitted program until each succeeds or ``max_iterations`` pass (``jax.lax.map`` over
-    the seeds instead of ``vmap`` for a learner whose ``seed_batching`` is ``"map"``).
+    vmapped, jitted program until each succeeds or ``max_iterations`` pass (one seed after
+    another, :func:`map_seeds_in_place`, instead of ``vmap`` for a learner whose
+    ``seed_batching`` is ``"map"``). ``state`` is donated to the program: do not use it after the
+    call (use the state returned).
 
-    A learner that has succeeded is frozen: its state stops changing. ``on_iteration(t, metrics,
+    A learner that has succeeded is frozen: its state stops changing (mapped, it no longer runs
+    its iteration; its metrics are then zeros). ``on_iteration(t, metrics,
     active, wall_s)`` is called after every iteration with host copies of the ``(B,)`` metrics,
     then ``after_iteration(t, state, success_at)`` with the state after iteration t (checkpoints).
     Iteration t uses the keys ``fold_in(seed_keys[b], t)``, so a run resumed with
@@ -191,11 +235,15 @@ def run_batched(learner, state, seed_keys, max_iterations: int, on_iteration=Non
     import jax.numpy as jnp
 
     def masked_iteration(state, key, active):
-        new, metrics = learner.iteration(state, key)
-        new = jax.tree_util.tree_map(lambda n, o: jnp.where(active, n, o), new, state)
-        return new, metrics
+        # a frozen seed skips its iteration where seeds run one after another (the mapped
+        # batching: a real branch); vmapped, both branches run and the result is selected
+        def hold(s, k):
+            _, shapes = jax.eval_shape(learner.iteration, s, k)
+            return s, jax.tree_util.tree_map(lambda m: jnp.zeros(m.shape, m.dtype), shapes)
 
-    step = seed_batched(learner, masked_iteration)
+        return jax.lax.cond(active, learner.iteration, hold, state, key)
+
+    step = seed_batched(learner, masked_iteration, donate=True)
     if hasattr(learner, "place"):  # a sharded learner's state starts where it will stay
         state = learner.place(state)
     b = seed_keys.shape[0]

@@ -1,3 +1,4 @@
+import functools
 import pathlib
 
 import jax
@@ -236,13 +237,20 @@ def test_dpp_normal_equations_match_dense_reference(x64, rng):
     np.testing.assert_allclose(got[m:], 0.0)
 
 
-def test_run_batched_freezes_seeds_at_success():
-    """iterations_to_success is 1-based and a seed stops changing once it has succeeded."""
+@pytest.mark.parametrize("batching", ["vmap", "map"])
+def test_run_batched_freezes_seeds_at_success(batching):
+    """iterations_to_success is 1-based and a seed stops changing once it has succeeded; where
+    seeds run one after another a frozen seed's iteration does not run at all."""
     from kdpp_jax.train import run_batched
 
+    calls = []
+
     class Stub:  # a learner whose seed b succeeds at iteration target[b] (1-based)
+        seed_batching = batching
+
         def iteration(self, state, key):
             t, target = state
+            jax.debug.callback(lambda: calls.append(1))
             new = (t + 1, target)
             return new, {"success": t + 1 >= target, "t": t}
 
@@ -253,6 +261,38 @@ def test_run_batched_freezes_seeds_at_success():
     assert success_at == [2, 5, None]
     np.testing.assert_array_equal(final[0], [2, 5, 6])  # frozen at success
     assert len(seen) == 6 and seen[2].tolist() == [False, True, True]
+    if batching == "map":
+        assert len(calls) == 2 + 5 + 6  # the iterations of active seeds only
+
+
+def test_seeds_mapped_in_place_equal_lax_map_and_donate_the_state():
+    """The mapped seed batching (one seed after another, each new state written over the old
+    one) gives what ``jax.lax.map`` gives, for a pytree state and metrics; with ``donate`` the
+    compiled program's outputs alias the state passed in (XLA's memory analysis)."""
+    from kdpp_jax.train import map_seeds_in_place
+
+    class Mapped:
+        seed_batching = "map"
+
+    def fn(state, key, active):
+        x, n = state
+        y = jnp.where(active, jnp.tanh(x) @ x.T + jax.random.normal(key, x.shape), x)
+        return (y, n + 1), {"norm": jnp.linalg.norm(y), "row": y[0]}
+
+    b = 4
+    state = (jax.random.normal(jax.random.PRNGKey(1), (b, 64, 64)), jnp.arange(b))
+    keys = jax.random.split(jax.random.PRNGKey(2), b)
+    active = jnp.array([True, False, True, True])
+    want = jax.jit(lambda *a: jax.lax.map(lambda x: fn(*x), a))(state, keys, active)
+    got = jax.jit(map_seeds_in_place(fn))(state, keys, active)
+    close = functools.partial(np.testing.assert_allclose, rtol=1e-6)
+    jax.tree_util.tree_map(close, got, want)
+    step = seed_batched(Mapped(), fn, donate=True)
+    memory = step.lower(state, keys, active).compile().memory_analysis()
+    if memory is not None:
+        assert memory.alias_size_in_bytes >= state[0].nbytes
+    jax.tree_util.tree_map(close, step(state, keys, active), want)
+    assert state[0].is_deleted()  # donated
 
 
 def test_non_finite_targets_keep_the_last_good_alpha():

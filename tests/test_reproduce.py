@@ -250,15 +250,15 @@ def test_a_timeout_sends_sigterm_then_kills_after_the_grace(tmp_path, monkeypatc
     with open(tmp_path / "out", "w") as out, open(tmp_path / "err", "w") as err:
         t0 = time.perf_counter()
         rc, reason = module.run_subprocess([sys.executable, "-c", CHILD, str(ready)], out, err,
-                                           timeout=10.0, grace=1.0)
+                                           timeout=4.0, grace=1.0)
         elapsed = time.perf_counter() - t0
     assert ready.exists()  # the signal came after the handler was in place
     assert elapsed < 30
     if ignore:  # still running after the grace: killed
-        assert rc is None and reason == ("timed out after 10 s; killed 1 s later (no checkpoint "
+        assert rc is None and reason == ("timed out after 4 s; killed 1 s later (no checkpoint "
                                          "of the last iterations)")
     else:
-        assert rc == 143 and reason == "timed out after 10 s"
+        assert rc == 143 and reason == "timed out after 4 s"
 
 
 def test_run_subprocess_returns_the_exit_code_within_the_timeout(tmp_path):
