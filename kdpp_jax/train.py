@@ -137,7 +137,8 @@ def seed_batched(learner, fn, donate: bool = False):
 
 def map_seeds_in_place(fn):
     """``fn(state, *rest) -> (new_state, metrics)`` over the leading seed axis, one seed after
-    another (a ``fori_loop``), each seed's new state written over its old one in the stacked state.
+    another (a ``scan`` over the seed indices), each seed's new state written over its old one in
+    the stacked state.
 
     Why not ``jax.lax.map``: it stacks its outputs into new buffers, so a program holds every
     seed's state twice (measured by XLA's memory analysis of the 10-seed iteration of
@@ -157,17 +158,12 @@ def map_seeds_in_place(fn):
             lambda s, x: jax.lax.dynamic_update_index_in_dim(s, x, i, 0), stacked, tree)
 
     def mapped(state, *rest):
+        def body(st, i):  # the state is the carry; the metrics are stacked as the outputs
+            new, metrics = fn(seed(st, i), *seed(rest, i))
+            return put(st, i, new), metrics
+
         b = jax.tree_util.tree_leaves(state)[0].shape[0]
-        _, metrics_shape = jax.eval_shape(fn, seed(state, 0), *seed(rest, 0))
-        metrics = jax.tree_util.tree_map(lambda m: jnp.zeros((b, *m.shape), m.dtype),
-                                         metrics_shape)
-
-        def body(i, carry):
-            st, ms = carry
-            new, m = fn(seed(st, i), *seed(rest, i))
-            return put(st, i, new), put(ms, i, m)
-
-        return jax.lax.fori_loop(0, b, body, (state, metrics))
+        return jax.lax.scan(body, state, jnp.arange(b))
 
     return mapped
 
@@ -234,14 +230,17 @@ def run_batched(learner, state, seed_keys, max_iterations: int, on_iteration=Non
     import jax
     import jax.numpy as jnp
 
+    # jitted, so that the metrics' shapes below come from the trace the branch uses
+    iterate = jax.jit(learner.iteration)
+
     def masked_iteration(state, key, active):
         # a frozen seed skips its iteration where seeds run one after another (the mapped
         # batching: a real branch); vmapped, both branches run and the result is selected
         def hold(s, k):
-            _, shapes = jax.eval_shape(learner.iteration, s, k)
+            _, shapes = iterate.eval_shape(s, k)
             return s, jax.tree_util.tree_map(lambda m: jnp.zeros(m.shape, m.dtype), shapes)
 
-        return jax.lax.cond(active, learner.iteration, hold, state, key)
+        return jax.lax.cond(active, iterate, hold, state, key)
 
     step = seed_batched(learner, masked_iteration, donate=True)
     if hasattr(learner, "place"):  # a sharded learner's state starts where it will stay
