@@ -118,7 +118,11 @@ def test_regression_on_the_leading_block_equals_the_whole_capacity(dtype):
         s2, m2 = run(blocks, 3)
         assert [int(m["dictionary_size"]) for m in m2] == counts
         m = counts[-1]
-        tol = 1e-10 if dt == jnp.float64 else 2e-4
+        # float32: P P^T = (L^-1 K_MN)(L^-1 K_MN)^T is whitened by the dictionary's Cholesky
+        # factor, so rounding that differs with the block size is amplified by cond(K_MM);
+        # the two runs stayed within 2e-4 of the largest entry on an AMD EPYC but differed by
+        # 4.0e-4 on an Intel Xeon (0.080 of 198.8), so the bound is the solve's 1e-3
+        tol = 1e-10 if dt == jnp.float64 else 1e-3
         np.testing.assert_allclose(s2.gram, s1.gram, rtol=tol, atol=tol * float(
             jnp.abs(s1.gram).max()))
         assert not np.any(np.asarray(s2.alpha[m:])) and not np.any(np.asarray(s2.gram[m:]))
