@@ -88,27 +88,3 @@ def on_leading_block(run_at: Callable, count, sizes: tuple[int, ...], axis_name:
     index = jnp.searchsorted(jnp.asarray(sizes, jnp.int32), count.astype(jnp.int32), side="left")
     return jax.lax.switch(jnp.minimum(index, len(sizes) - 1),
                           [functools.partial(run_at, k) for k in sizes])
-
-
-def solve_leading_block(solve: Callable, system, rhs, count, sizes: tuple[int, ...]):
-    """``solve`` on the smallest leading ``k x k`` block of ``system`` (``k`` in ``sizes``) that
-    holds the ``count`` stored samples; the solution is padded back to the capacity with zeros
-    (:func:`on_leading_block`).
-
-    Exact: the rows and columns at and past ``count`` are the identity with right-hand side 0,
-    so they decouple from the stored ones and their solution is 0 in any block that contains
-    them. ``solve(system, rhs) -> (x, aux)``, with ``aux``'s shapes independent of the size. A
-    jitter escalation inside ``solve`` must take its scale from the whole system (as
-    :class:`DppLinearLearner` passes it): the block's own mean diagonal would count the padding's
-    ones differently, and the jittered padding still decouples."""
-    n = system.shape[0]
-    if not sizes or sizes[-1] != n:
-        raise ValueError(f"sizes {sizes} must end at the capacity {n}")
-
-    def run_at(k):
-        if k == n:
-            return solve(system, rhs)
-        x, aux = solve(system[:k, :k], rhs[:k])
-        return jnp.pad(x, (0, n - k)), aux
-
-    return on_leading_block(run_at, count, sizes)

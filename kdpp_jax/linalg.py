@@ -129,8 +129,26 @@ def check_cholesky_form(method: str) -> str:
     return method
 
 
+def cholesky_in_place(matrix) -> jax.Array:
+    """Lower Cholesky factor of a symmetric positive definite matrix with as few copies of it as
+    XLA allows.
+
+    LAPACK and cuSOLVER take column-major matrices, and ``jnp.linalg.cholesky`` symmetrises its
+    input first: a row-major N x N matrix gets a symmetrised copy and a transposed one. The
+    factor here is that of ``matrix.T``, the same matrix read from its other triangle, whose
+    column-major form is ``matrix``'s own row-major bytes, and nothing is symmetrised: XLA's CPU
+    compiler then keeps one copy, for the factorisation that overwrites its operand (measured for
+    the dual baselines' iterations, ``docs/performance.md``). For matrices symmetric entry by
+    entry (those systems: the same products in the same order on both sides of the diagonal);
+    for one symmetric only up to rounding it gives the factor of its upper triangle."""
+    return jax.lax.linalg.cholesky(matrix.T, symmetrize_input=False)
+
+
 def cholesky(matrix, precision=HIGHEST, method: str = "xla") -> jax.Array:
-    """Lower Cholesky factor of an SPD matrix in the form ``method`` names (module docstring)."""
+    """Lower Cholesky factor of an SPD matrix in the form ``method`` names (module docstring), or
+    ``"in_place"``: :func:`cholesky_in_place` (internal, for the dual baselines)."""
+    if method == "in_place":
+        return cholesky_in_place(matrix)
     if check_cholesky_form(method) == "xla":
         return jnp.linalg.cholesky(matrix)
     return blocked_cholesky(matrix, precision)

@@ -22,6 +22,7 @@ normal equations accumulate over chunks of samples, so memory is O(chunk x M + M
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
@@ -71,20 +72,24 @@ def add_normal_equations(a: NormalEquations, b: NormalEquations) -> NormalEquati
 
 
 def cholesky_with_jitter(matrix, max_tries: int = 8, method: str = "xla", precision=HIGHEST,
-                         scale=None):
+                         scale=None, rebuild: Callable[[], jax.Array] | None = None):
     """Cholesky factor of an SPD matrix, adding diagonal jitter (1e-7, 1e-6, ... x ``scale``, by
     default the mean diagonal) until the factor is finite. Returns ``(L, SolveInfo)``; ``ok`` is
     false if every try failed. ``method`` is the factorisation's form
-    (:func:`kdpp_jax.linalg.cholesky`)."""
+    (:func:`kdpp_jax.linalg.cholesky`, ``"in_place"`` included).
+
+    ``rebuild``: a function that returns ``matrix`` again (rebuilding it from its data). With it
+    the jittered tries, which run only if the first factorisation fails, factor ``rebuild()``
+    instead of keeping ``matrix`` alive beside its factor: with ``"in_place"`` the dual
+    baselines' N x N systems need about three N x N buffers instead of five
+    (``docs/performance.md``)."""
     n = matrix.shape[0]
-    eye = jnp.eye(n, dtype=matrix.dtype)
     scale = jnp.mean(jnp.diag(matrix)) if scale is None else jnp.asarray(scale, matrix.dtype)
+    diag = jnp.arange(n)
+    again = (lambda: matrix) if rebuild is None else rebuild
 
-    def attempt(jitter):
-        chol = cholesky(matrix + jitter * eye, precision, method)
-        return chol, jnp.all(jnp.isfinite(chol))
-
-    chol0, ok0 = attempt(jnp.zeros((), matrix.dtype))
+    chol0 = cholesky(matrix, precision, method)
+    ok0 = jnp.all(jnp.isfinite(chol0))
 
     def cond(carry):
         tries, _, _, ok = carry
@@ -93,12 +98,11 @@ def cholesky_with_jitter(matrix, max_tries: int = 8, method: str = "xla", precis
     def body(carry):
         tries, _, _, _ = carry
         jitter = scale * 10.0 ** (tries.astype(matrix.dtype) - 7.0)
-        chol, ok = attempt(jitter)
-        return tries + 1, jitter, chol, ok
+        chol = cholesky(again().at[diag, diag].add(jitter), precision, method)
+        return tries + 1, jitter, chol, jnp.all(jnp.isfinite(chol))
 
     _, jitter, chol, ok = jax.lax.while_loop(
-        cond, body, (jnp.zeros((), jnp.int32), jnp.zeros((), matrix.dtype), chol0, ok0)
-    )
+        cond, body, (jnp.zeros((), jnp.int32), jnp.zeros((), matrix.dtype), chol0, ok0))
     return chol, SolveInfo(jitter, ok)
 
 

@@ -40,6 +40,14 @@ def empty_store(capacity: int, state_dim: int, dtype=jnp.float32) -> SampleStore
     )
 
 
+def leading_samples(store: SampleStore, k: int) -> SampleStore:
+    """The first ``k`` rows of the store (``k`` static): every stored sample where ``count <= k``,
+    with the same count. A computation over the stored samples gives the same result on it as on
+    the whole store, at the block's size (``baselines.dpp_linear.fit_on_leading_block``)."""
+    return SampleStore(store.obs[:k], store.action[:k], store.reward[:k], store.next_obs[:k],
+                       store.count)
+
+
 def append_samples(store: SampleStore, batch: Transitions) -> tuple[SampleStore, jax.Array]:
     """Appends a flat batch ``(B, ...)`` of transitions at ``count``.
 

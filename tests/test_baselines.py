@@ -18,7 +18,12 @@ from kdpp_jax.baselines import (
     grid_feature_count,
     make_baseline,
 )
-from kdpp_jax.baselines.dpp_linear import dpp_dual_system, dual_kernel_matvec, ridge_dual_solve
+from kdpp_jax.baselines.dpp_linear import (
+    dpp_dual_system,
+    dual_kernel_matvec,
+    fit_on_leading_block,
+    ridge_dual_solve,
+)
 from kdpp_jax.baselines.features import (
     action_rbf_grid,
     action_table_gram,
@@ -37,7 +42,7 @@ from kdpp_jax.baselines.lspi import (
     lstdq_dual_system,
     solve_klspi_weights,
 )
-from kdpp_jax.blocks import leading_block_sizes, solve_leading_block
+from kdpp_jax.blocks import leading_block_sizes
 from kdpp_jax.dictionary import leading_slots
 from kdpp_jax.platform import batched_lapack_can_deadlock
 from kdpp_jax.config import AlgoConfig
@@ -195,48 +200,56 @@ def test_leading_block_sizes():
         leading_block_sizes(64, 32, 0)
 
 
-def padded_system(rng, count, capacity, symmetric):
-    """A well-conditioned system on the first ``count`` rows and columns, the identity past them,
-    and a right-hand side that is 0 there: what the dual learners solve."""
-    a = rng.normal(size=(count, count))
-    block = a @ a.T / count + np.eye(count) if symmetric else np.eye(count) + 0.3 * a / count**0.5
-    system = np.eye(capacity)
-    system[:count, :count] = block
-    rhs = np.zeros(capacity)
-    rhs[:count] = rng.normal(size=count)
-    return system, rhs
+def dual_fit(name, state_grid, table, gamma=0.9, eta=0.7, sigma=0.1, ridge=1e-2):
+    """``fit(store, c) -> (new c, (the block size it ran on, solve ok))``: DPP's regression or
+    LSPI's policy iteration on whatever store it is given, as the learners run them."""
+
+    def fit(store, c):
+        kernel = store_state_kernel(store.obs, state_grid)
+        if name == "dpp":
+            system, y, _ = dpp_dual_system(store, c, kernel, table, gamma, eta, sigma, 8)
+            new_c, info = ridge_dual_solve(system, y)
+            ok = info.ok
+        else:
+            new_c, ok, _ = lspi_dual_policy_iteration(store, c, kernel, table, gamma, ridge, 2, 8)
+        return new_c, (jnp.int32(store.capacity), ok)
+
+    return fit
 
 
-@pytest.mark.parametrize("symmetric", [True, False])
-def test_solve_on_the_leading_block_equals_the_whole_solve(x64, rng, symmetric):
-    """Every count, each seed under lax.map with its own count: the solution equals the solve of
-    the whole padded system and the branch that ran is the smallest block holding the count."""
-    capacity, sizes = 48, leading_block_sizes(48, 8, 4)  # (16, 24, 40, 48)
+@pytest.mark.parametrize("name", ["dpp", "lspi"])
+def test_fit_on_the_leading_block_equals_the_whole_store(x64, rng, name):
+    """Every count, each seed under lax.map with its own count: DPP's regression and LSPI's
+    policy iteration built and solved on the smallest leading block of the store that holds the
+    samples equal the same on the whole padded store, and the block is that size."""
+    capacity, sizes = 48, leading_block_sizes(48, 8, 4)
     assert sizes == (16, 24, 40, 48)
-
-    def solve(system, rhs):
-        x = (ridge_dual_solve(system, rhs)[0] if symmetric else lstdq_dual_solve(system, rhs))
-        return x, jnp.int32(system.shape[0])  # aux: the block size this branch solved
-
     counts = [1, 16, 17, 24, 25, 39, 40, 41, 48]
-    problems = [padded_system(rng, c, capacity, symmetric) for c in counts]
-    systems = jnp.asarray(np.stack([p[0] for p in problems]))
-    rhss = jnp.asarray(np.stack([p[1] for p in problems]))
-    run = jax.jit(lambda s, r, c: jax.lax.map(
-        lambda x: solve_leading_block(solve, *x, sizes), (s, r, c)))
-    xs, used = run(systems, rhss, jnp.asarray(counts, jnp.int32))
-    for (system, rhs), c, x, k in zip(problems, counts, np.asarray(xs), np.asarray(used)):
-        assert k == min(s for s in sizes if s >= c)
-        np.testing.assert_allclose(x, np.linalg.solve(system, rhs), rtol=1e-10, atol=1e-12)
-        assert np.all(x[c:] == 0.0)
+    store, state_grid, table, _, _ = random_problem(rng, n=48, capacity=48)
+    stores = SampleStore(*(jnp.stack([x] * len(counts)) for x in store[:4]),
+                         jnp.asarray(counts, jnp.int32))
+    c0 = jnp.asarray(rng.normal(size=(len(counts), capacity)))
+    c0 = jnp.where(jnp.arange(capacity)[None, :] < stores.count[:, None], c0, 0.0)
+    fit = dual_fit(name, state_grid, table)
+    blocked = jax.jit(lambda st, c: jax.lax.map(
+        lambda x: fit_on_leading_block(fit, *x, sizes), (st, c)))
+    whole = jax.jit(lambda st, c: jax.lax.map(
+        lambda x: fit_on_leading_block(fit, *x, (capacity,)), (st, c)))
+    (xs, (used, ok)), (ref, (used_ref, _)) = blocked(stores, c0), whole(stores, c0)
+    assert bool(jnp.all(ok)) and bool(jnp.all(used_ref == capacity))
+    for count, x, x_ref, k in zip(counts, np.asarray(xs), np.asarray(ref), np.asarray(used)):
+        assert k == min(s for s in sizes if s >= count)
+        np.testing.assert_allclose(x, x_ref, rtol=1e-9, atol=1e-12 * np.abs(x_ref).max())
+        assert np.all(x[count:] == 0.0)
     with pytest.raises(ValueError, match="end at the capacity"):
-        solve_leading_block(solve, systems[0], rhss[0], jnp.int32(3), (16, 24))
+        fit_on_leading_block(fit, store, c0[0], (16, 24))
 
 
-def test_leading_block_solve_with_jitter_and_under_vmap(x64, rng):
-    """A stored block that needs jitter (indefinite by 1e-3): with the whole system's jitter scale
-    the block solve equals the whole jittered solve; vmapped (without the seed axis: the whole
-    capacity) too."""
+def test_jittered_tries_rebuild_the_system_and_the_block_uses_the_whole_scale(x64, rng):
+    """A stored block that needs jitter (indefinite by 1e-3): the tries that rebuild the system
+    give the factor of the tries that keep it, and with the whole system's jitter scale the
+    block's solve equals the whole jittered solve; vmapped without the seed axis, the block is
+    the whole capacity."""
     capacity, count, sizes = 48, 20, (16, 24, 40, 48)
     b = rng.normal(size=(count, 5))
     system = np.eye(capacity)
@@ -245,23 +258,30 @@ def test_leading_block_solve_with_jitter_and_under_vmap(x64, rng):
     rhs[:count] = rng.normal(size=count)
     system, rhs = jnp.asarray(system), jnp.asarray(rhs)
     scale = jnp.mean(jnp.diag(system))
-
-    def solve(s, r):
-        return ridge_dual_solve(s, r, jitter_scale=scale)
-
-    whole, info = jax.jit(solve)(system, rhs)
-    block, block_info = jax.jit(lambda s, r: solve_leading_block(solve, s, r, jnp.int32(count),
-                                                                 sizes))(system, rhs)
+    kept, info = jax.jit(lambda s, r: ridge_dual_solve(s, r, scale))(system, rhs)
+    rebuilt, rebuilt_info = jax.jit(lambda s, r: ridge_dual_solve(
+        s, r, scale, rebuild=lambda: s + 0.0))(system, rhs)
     assert bool(info.ok) and float(info.jitter) > 1e-3
-    assert float(block_info.jitter) == float(info.jitter)
-    np.testing.assert_allclose(block, whole, rtol=1e-9, atol=1e-12)
-    mapped = jax.jit(jax.vmap(lambda s, r, c: solve_leading_block(
-        lambda x, y: (lstdq_dual_solve(x, y), ()), s, r, c, sizes)[0]))
-    counts = jnp.asarray([20, 40], jnp.int32)
-    eye_ish = jnp.stack([system + 2e-3 * jnp.eye(capacity)] * 2)
-    got = mapped(eye_ish, jnp.stack([rhs, rhs]), counts)
-    for x in got:
-        np.testing.assert_allclose(x, np.linalg.solve(eye_ish[0], rhs), rtol=1e-9, atol=1e-12)
+    assert float(rebuilt_info.jitter) == float(info.jitter)
+    np.testing.assert_allclose(rebuilt, kept, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(kept[:count], np.linalg.solve(
+        system[:count, :count] + float(info.jitter) * np.eye(count), rhs[:count]), rtol=1e-8)
+    store = SampleStore(jnp.zeros((capacity, 1)), jnp.zeros(capacity, jnp.int32),
+                        jnp.zeros(capacity), jnp.zeros((capacity, 1)), jnp.int32(count))
+
+    def fit(st, c):  # the block of the system above, with the whole capacity's jitter steps
+        k = st.capacity
+        x, i = ridge_dual_solve(system[:k, :k], rhs[:k], scale)
+        return x, (i.jitter, jnp.int32(k))
+
+    block, (jitter, k) = jax.jit(lambda st: fit_on_leading_block(
+        fit, st, jnp.zeros(capacity), sizes))(store)
+    assert int(k) == 24 and float(jitter) == float(info.jitter)
+    np.testing.assert_allclose(block, kept, rtol=1e-9, atol=1e-12)
+    stores = jax.tree_util.tree_map(lambda x: jnp.stack([x, x]), store)
+    _, (_, ks) = jax.jit(jax.vmap(lambda st: fit_on_leading_block(
+        fit, st, jnp.zeros(capacity), sizes)))(stores)
+    assert list(np.asarray(ks)) == [48, 48]
 
 
 def test_dual_lstdq_equals_primal_lstdq(x64, rng):

@@ -28,9 +28,10 @@ dictionary:
 4. a greedy test rollout.
 
 The padded rows and columns of the system are the identity and their targets 0, so c = 0 there,
-and the solve runs on the smallest static leading block that holds the stored samples
-(:func:`kdpp_jax.blocks.solve_leading_block`, ``algo.num_block_sizes``). A non-finite target or a
-failed solve keeps the whole previous state (as KDPP).
+and the regression runs on the smallest static leading block of the store that holds the stored
+samples, its k x k system built at that size (:func:`fit_on_leading_block`,
+``algo.num_block_sizes``). A non-finite target or a failed solve keeps the whole previous state
+(as KDPP).
 
 ``seed_batching = "map"``: the N x N temporaries are GBs per seed on the real configs, so seeds run
 one after another inside one program (``jax.lax.map``), never vmapped side by side.
@@ -38,7 +39,6 @@ one after another inside one program (``jax.lax.map``), never vmapped side by si
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -57,7 +57,7 @@ from kdpp_jax.baselines.features import (
     state_rbf_grid,
     store_state_kernel,
 )
-from kdpp_jax.blocks import leading_block_sizes, solve_leading_block
+from kdpp_jax.blocks import leading_block_sizes, on_leading_block
 from kdpp_jax.dpp import boltzmann_entropy, dpp_target, entropy_sample
 from kdpp_jax.kernels import HIGHEST
 from kdpp_jax.learner import Hyperparameters, LearnerConfig
@@ -69,7 +69,7 @@ from kdpp_jax.rollout import (
     rollout,
     softmax_policy,
 )
-from kdpp_jax.samples import SampleStore, append_samples, empty_store
+from kdpp_jax.samples import SampleStore, append_samples, empty_store, leading_samples
 
 
 class DualState(NamedTuple):
@@ -215,11 +215,37 @@ def dpp_dual_system(store: SampleStore, c, state_kernel: Callable, action_table,
     return system, y, finite
 
 
-def ridge_dual_solve(system, y, jitter_scale=None) -> tuple[jax.Array, SolveInfo]:
+def ridge_dual_solve(system, y, jitter_scale=None, rebuild: Callable | None = None
+                     ) -> tuple[jax.Array, SolveInfo]:
     """``c = system^-1 y`` for the SPD ridge system, by Cholesky with jitter escalation (in steps
-    of ``jitter_scale``, by default the system's mean diagonal)."""
-    chol, info = cholesky_with_jitter(system, scale=jitter_scale)
+    of ``jitter_scale``, by default the system's mean diagonal), factored in the system's own
+    buffer (:func:`kdpp_jax.linalg.cholesky_in_place`). ``rebuild() -> system``, if given, serves
+    the jittered tries, so that ``system`` need not outlive its factorisation
+    (:func:`kdpp_jax.regression.cholesky_with_jitter`)."""
+    chol, info = cholesky_with_jitter(system, method="in_place", scale=jitter_scale,
+                                      rebuild=rebuild)
     return cho_solve((chol, True), y), info
+
+
+def fit_on_leading_block(fit: Callable, store: SampleStore, c, sizes: tuple[int, ...]):
+    """``fit(store_k, c_k) -> (new c_k (k,), aux)`` on the first ``k`` rows of the sample store
+    and of the dual weights ``c``, ``k`` the smallest of ``sizes`` that holds the stored samples
+    (:func:`kdpp_jax.blocks.on_leading_block`); the new weights are padded back to the capacity
+    with zeros. Returns ``(new c (N,), aux)``; ``aux``'s shapes must not depend on ``k``.
+
+    Everything ``fit`` builds is built at the block's size: the k x k system, never the capacity's
+    N x N one with an identity on the padding (unless the block is the whole store), so both the
+    memory and the work of each iteration follow the samples stored so far. Exact: the rows past
+    the count are padding, with weight 0 and masked out of every kernel sum and system row."""
+    n = store.capacity
+    if not sizes or sizes[-1] != n:
+        raise ValueError(f"sizes {sizes} must end at the capacity {n}")
+
+    def run_at(k):
+        new_c, aux = fit(leading_samples(store, k), c[:k])
+        return jnp.pad(new_c, (0, n - k)), aux
+
+    return on_leading_block(run_at, store.count, sizes)
 
 
 def dual_kernel_matvec(store: SampleStore, c, state_kernel: Callable, action_table, chunk_size: int,
@@ -346,20 +372,33 @@ class DppLinearLearner(DualGridLearner):
         tr, flat, samples, dropped = self._explore(state, key)
         kernel = self.state_kernel(samples)
 
-        def sweep(_, carry):
-            weights, finite, ok, _, _, _ = carry
-            system, y, finite_i = dpp_dual_system(samples, weights, kernel, self.action_table,
-                                                  h.gamma, h.eta, h.sigma, c.chunk_size, prec)
-            solve = functools.partial(ridge_dual_solve,  # jitter steps of the whole system's
-                                      jitter_scale=jnp.mean(jnp.diag(system)))
-            new_weights, info = solve_leading_block(solve, system, y, samples.count,
-                                                    self.block_sizes)
-            good = finite_i & info.ok & jnp.all(jnp.isfinite(new_weights))
-            fitted = dual_kernel_matvec(samples, new_weights, kernel, self.action_table,
+        n = c.store_capacity
+
+        def fit(store, weights):  # one regression on the leading block ``store`` (k rows)
+            kern = self.state_kernel(store)
+
+            def build():
+                return dpp_dual_system(store, weights, kern, self.action_table, h.gamma, h.eta,
+                                       h.sigma, c.chunk_size, prec)
+
+            system, y, finite = build()
+            # jitter steps of the whole capacity's system (its padding's diagonal is 1); the
+            # diagonal by a gather (jnp.trace would make an N x N masked copy)
+            k = jnp.arange(store.capacity)
+            scale = (jnp.sum(system[k, k]) + (n - store.capacity)) / n
+            new_weights, info = ridge_dual_solve(system, y, scale, lambda: build()[0])
+            fitted = dual_kernel_matvec(store, new_weights, kern, self.action_table,
                                         c.chunk_size, prec)
             sq = jnp.sum(y * y)
             residual = jnp.sqrt(jnp.sum(jnp.square(fitted - y))
                                 / jnp.maximum(sq, jnp.finfo(self.dtype).tiny))
+            return new_weights, (finite, info, sq, residual)
+
+        def sweep(_, carry):
+            weights, finite, ok, _, _, _ = carry
+            new_weights, (finite_i, info, sq, residual) = fit_on_leading_block(
+                fit, samples, weights, self.block_sizes)
+            good = finite_i & info.ok & jnp.all(jnp.isfinite(new_weights))
             return (jnp.where(good, new_weights, weights), finite & finite_i, ok & good, sq,
                     residual, info.jitter)
 

@@ -219,12 +219,14 @@ def explicit_grid_features(states, actions, state_grid: RbfGrid, action_codes, m
 
 
 def dual_peak_bytes(store_capacity: int, chunk_size: int, itemsize: int) -> int:
-    """Estimated peak memory of one dual iteration: four ``N x N`` arrays (the system being built,
-    its jittered copy, the factor and one temporary of the factorisation) plus a few ``chunk x N``
-    kernel blocks. Measured on an NVIDIA H200 at N = 30720 in float64 (``configs/arm4.toml``):
-    DPP peaked at 30.3 GB = 4.0 N^2 x 8 bytes, LSPI at 22.7 GB = 3.0 N^2 x 8 bytes."""
+    """Estimated peak memory of one dual iteration: 3.25 ``N x N`` arrays (the system, the copy
+    the factorisation runs in, and the system rebuilt for a jittered try, which XLA allocates
+    whether or not one runs) plus a few ``chunk x N`` kernel blocks. XLA's memory analysis of one
+    float64 iteration on the CPU (``docs/performance.md``): DPP 3.16 N^2 and LSPI 2.01 N^2 at N =
+    30720 and 40960, DPP 3.19 N^2 at 51200; it was 5.16 and 3.00 N^2 before the systems were
+    built on the leading block and factored without a kept copy."""
     n = int(store_capacity)
-    return (4 * n * n + 4 * int(chunk_size) * n) * int(itemsize)
+    return (13 * n * n // 4 + 4 * int(chunk_size) * n) * int(itemsize)
 
 
 def check_dual_tractable(name: str, feature_count: int, store_capacity: int, chunk_size: int,

@@ -67,13 +67,14 @@ from kdpp_jax.baselines.dpp_linear import (
     DualState,
     collect_samples,
     filled_chunks,
+    fit_on_leading_block,
     iteration_metrics,
     keep_state_on_fault,
     samples_finite,
     store_chunk,
 )
 from kdpp_jax.baselines.features import dual_action_weights, dual_preferences
-from kdpp_jax.blocks import dictionary_block_sizes, on_leading_block, solve_leading_block
+from kdpp_jax.blocks import dictionary_block_sizes, on_leading_block
 from kdpp_jax.dictionary import (
     Dictionary,
     dictionary_kernel,
@@ -145,25 +146,20 @@ def lstdq_dual_solve(system, rhs) -> jax.Array:
 
 
 def lspi_dual_policy_iteration(store: SampleStore, c, state_kernel: Callable, action_table, gamma,
-                               ridge, iterations: int, chunk_size: int, precision=HIGHEST,
-                               block_sizes: tuple[int, ...] | None = None):
-    """``iterations`` rounds of: pi = greedy w.r.t. Q_c, c = dual LSTD-Q of pi.
+                               ridge, iterations: int, chunk_size: int, precision=HIGHEST):
+    """``iterations`` rounds of: pi = greedy w.r.t. Q_c, c = dual LSTD-Q of pi, over the whole
+    of ``store`` (:class:`LspiLearner` passes the leading block that holds the samples,
+    :func:`~kdpp_jax.baselines.dpp_linear.fit_on_leading_block`).
 
     A non-finite solution stops the update (c stays at the last finite one). Returns
-    ``(c, all solutions finite, all systems finite)``. ``block_sizes``: the static sizes of the
-    leading block the LU solve runs on (:func:`~kdpp_jax.blocks.solve_leading_block`;
-    default: the whole capacity)."""
-    sizes = (store.capacity,) if block_sizes is None else tuple(block_sizes)
-
-    def solve(system, rhs):
-        return lstdq_dual_solve(system, rhs), ()
+    ``(c, all solutions finite, all systems finite)``."""
 
     def one_round(_, carry):
         c, ok, system_ok = carry
         pi = dual_greedy_actions(state_kernel, store, c, action_table, precision)
         system, rhs, finite = lstdq_dual_system(store, state_kernel, action_table, pi, gamma, ridge,
                                                 chunk_size, precision)
-        new_c, _ = solve_leading_block(solve, system, rhs, store.count, sizes)
+        new_c = lstdq_dual_solve(system, rhs)
         good = finite & jnp.all(jnp.isfinite(new_c))
         return jnp.where(good, new_c, c), ok & jnp.all(jnp.isfinite(new_c)), system_ok & finite
 
@@ -215,12 +211,19 @@ class LspiLearner(DualGridLearner):
         self.trace_count += 1
         c, h, prec = self.config, state.hyper, self.precision
         tr, flat, samples, dropped = self._explore(state, key)
+
+        def fit(store, weights):  # on the leading block ``store`` that holds the samples
+            kern = self.state_kernel(store)
+            new_weights, solution_ok, system_ok = lspi_dual_policy_iteration(
+                store, weights, kern, self.action_table, h.gamma, self.algo.ridge,
+                self.algo.policy_iterations, c.chunk_size, prec)
+            sums = dual_bellman_residual(store, new_weights, kern, self.action_table, h.gamma,
+                                         c.chunk_size, prec)
+            return new_weights, (solution_ok, system_ok, sums)
+
+        weights, (solution_ok, system_ok, (target_sq, residual_sq)) = fit_on_leading_block(
+            fit, samples, state.weights, self.block_sizes)
         kernel = self.state_kernel(samples)
-        weights, solution_ok, system_ok = lspi_dual_policy_iteration(
-            samples, state.weights, kernel, self.action_table, h.gamma, self.algo.ridge,
-            self.algo.policy_iterations, c.chunk_size, prec, self.block_sizes)
-        target_sq, residual_sq = dual_bellman_residual(samples, weights, kernel, self.action_table,
-                                                       h.gamma, c.chunk_size, prec)
         test, test_metrics, final = greedy_test_rollout(
             self.env, self.preferences_fn(samples, weights, kernel), c.test_steps)
         new_state = DualState(weights, samples, state.iteration + 1, state.rejected_full,
