@@ -88,6 +88,11 @@ class AlgoConfig:
     #: every stored sample or dictionary point (vmapped seeds: the largest of theirs); 1: always
     #: the whole capacity
     num_block_sizes: int = 8
+    #: DPP: jittered Cholesky retries of a failed factorisation (KDPP's escalation, 1e-7, 1e-6, ...
+    #: times the mean diagonal); 0 drops them, and with them the rebuilt N x N system XLA
+    #: allocates for them whether or not one runs (3.16 -> 2.04 N^2 at N = 30720): a failed
+    #: factorisation then keeps the previous state (``solve_ok`` false)
+    jitter_tries: int = 8
 
 
 @dataclasses.dataclass(frozen=True)
@@ -227,6 +232,7 @@ def _check_range(cfg: Config) -> None:
     need(a.ridge > 0.0, "algo.ridge", "must be > 0")
     need(a.max_dual_gb > 0.0, "algo.max_dual_gb", "must be > 0")
     need(a.num_block_sizes >= 1, "algo.num_block_sizes", "must be >= 1")
+    need(0 <= a.jitter_tries <= 20, "algo.jitter_tries", "must lie in [0, 20]")
 
 
 def _check_env(env: dict) -> dict:

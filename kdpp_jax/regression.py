@@ -75,7 +75,8 @@ def cholesky_with_jitter(matrix, max_tries: int = 8, method: str = "xla", precis
                          scale=None, rebuild: Callable[[], jax.Array] | None = None):
     """Cholesky factor of an SPD matrix, adding diagonal jitter (1e-7, 1e-6, ... x ``scale``, by
     default the mean diagonal) until the factor is finite. Returns ``(L, SolveInfo)``; ``ok`` is
-    false if every try failed. ``method`` is the factorisation's form
+    false if every try failed (``max_tries = 0``: the first factorisation only). ``method`` is
+    the factorisation's form
     (:func:`kdpp_jax.linalg.cholesky`, ``"in_place"`` included).
 
     ``rebuild``: a function that returns ``matrix`` again (rebuilding it from its data). With it
@@ -90,6 +91,8 @@ def cholesky_with_jitter(matrix, max_tries: int = 8, method: str = "xla", precis
 
     chol0 = cholesky(matrix, precision, method)
     ok0 = jnp.all(jnp.isfinite(chol0))
+    if max_tries == 0:  # no retry loop, nor the buffers XLA gives it
+        return chol0, SolveInfo(jnp.zeros((), matrix.dtype), ok0)
 
     def cond(carry):
         tries, _, _, ok = carry

@@ -599,6 +599,22 @@ def test_learners_equal_with_and_without_the_leading_block(baseline_runs, name):
                 np.testing.assert_allclose(m[key], metrics[t][key], rtol=1e-7, atol=1e-10)
 
 
+def test_dpp_without_jitter_tries_equals_the_default(baseline_runs):
+    """algo.jitter_tries = 0 drops the retries (and their N x N buffer) but changes nothing where
+    no retry is needed; the estimate counts one N x N array less."""
+    learner, states, metrics = baseline_runs["dpp"]
+    with enable_x64():
+        other = make_baseline("dpp", PlanarArm(2), LearnerConfig(**TINY_KDPP),
+                              AlgoConfig(policy_iterations=2, jitter_tries=0), dtype=jnp.float64)
+        step, state = jax.jit(other.iteration), other.init()
+        for t in range(2):
+            state, m = step(state, train_keys(2, t)[0])
+            assert float(metrics[t]["solve_jitter"]) == 0.0 and bool(m["solve_ok"])
+            np.testing.assert_array_equal(state.weights, states[t].weights)
+    n = learner.config.store_capacity
+    assert learner.peak_bytes_estimate - other.peak_bytes_estimate == n * n * 8
+
+
 def test_dpp_fault_keeps_the_whole_previous_state(x64):
     """A NaN reward poisons the DPP targets: the iteration is flagged and nothing is stored."""
 

@@ -57,6 +57,7 @@ def test_shipped_configs_are_valid(configs):
                                    "run.x64 = false"),
         ("run.triangular_solve='cublas'", "run.triangular_solve must be one of 'xla', 'blocked'"),
         ("run.cholesky='potrf'", "run.cholesky must be one of 'xla', 'blocked'"),
+        ("algo.jitter_tries=-1", "algo.jitter_tries must lie in [0, 20]"),
         ("kdpp.explore_schedule='linear'", "kdpp.explore_schedule must be one of 'constant', "
                                            "'per_update'"),
         ("env.num_jonts=3", "unknown key env.num_jonts for env 'arm' (did you mean 'num_joints'?)"),

@@ -86,6 +86,18 @@ def test_cholesky_jitter_escalates_on_failure():
     assert bool(jnp.all(jnp.isfinite(chol)))
     chol, info = cholesky_with_jitter(jnp.eye(3) * 2.0)
     assert bool(info.ok) and float(info.jitter) == 0.0
+    # no tries: the first factorisation only, a failure reported as such
+    _, info = cholesky_with_jitter(jnp.outer(v, v) - 1e-3 * jnp.eye(5), max_tries=0)
+    assert not bool(info.ok) and float(info.jitter) == 0.0
+    chol, info = cholesky_with_jitter(jnp.eye(3) * 2.0, max_tries=0)
+    assert bool(info.ok)
+    np.testing.assert_allclose(chol, np.sqrt(2.0) * np.eye(3))
+    # the tries that rebuild the matrix give the tries that keep it
+    m = jnp.outer(v, v) - 1e-3 * jnp.eye(5)
+    kept, kept_info = cholesky_with_jitter(m)
+    rebuilt, info = cholesky_with_jitter(m, rebuild=lambda: jnp.outer(v, v) - 1e-3 * jnp.eye(5))
+    assert float(info.jitter) == float(kept_info.jitter) > 0
+    np.testing.assert_array_equal(rebuilt, kept)
 
 
 def test_factor_of_a_leading_block_takes_the_whole_systems_jitter(x64):

@@ -215,14 +215,14 @@ def dpp_dual_system(store: SampleStore, c, state_kernel: Callable, action_table,
     return system, y, finite
 
 
-def ridge_dual_solve(system, y, jitter_scale=None, rebuild: Callable | None = None
-                     ) -> tuple[jax.Array, SolveInfo]:
-    """``c = system^-1 y`` for the SPD ridge system, by Cholesky with jitter escalation (in steps
-    of ``jitter_scale``, by default the system's mean diagonal), factored in the system's own
-    buffer (:func:`kdpp_jax.linalg.cholesky_in_place`). ``rebuild() -> system``, if given, serves
-    the jittered tries, so that ``system`` need not outlive its factorisation
+def ridge_dual_solve(system, y, jitter_scale=None, rebuild: Callable | None = None,
+                     jitter_tries: int = 8) -> tuple[jax.Array, SolveInfo]:
+    """``c = system^-1 y`` for the SPD ridge system, by Cholesky with up to ``jitter_tries``
+    jittered retries (in steps of ``jitter_scale``, by default the system's mean diagonal),
+    factored with :func:`kdpp_jax.linalg.cholesky_in_place`. ``rebuild() -> system``, if given,
+    serves the jittered tries, so that ``system`` need not outlive its factorisation
     (:func:`kdpp_jax.regression.cholesky_with_jitter`)."""
-    chol, info = cholesky_with_jitter(system, method="in_place", scale=jitter_scale,
+    chol, info = cholesky_with_jitter(system, jitter_tries, method="in_place", scale=jitter_scale,
                                       rebuild=rebuild)
     return cho_solve((chol, True), y), info
 
@@ -314,12 +314,18 @@ class DualGridLearner(BaselineLearner):
         #: estimated peak bytes of one iteration; construction raises Intractable above max_dual_gb
         self.peak_bytes_estimate = check_dual_tractable(
             self.name, self.feature_count, config.store_capacity, config.chunk_size,
-            self.dtype.itemsize, algo.max_dual_gb)
+            self.dtype.itemsize, algo.max_dual_gb, self.square_arrays(algo))
         self.action_table = action_table_gram(self.action_codes, self.action_features,
                                               self.action_grid, precision)  # (A, A)
         #: static sizes of the leading block each dual solve runs on (:func:`leading_block_sizes`)
         self.block_sizes = leading_block_sizes(config.store_capacity, config.chunk_size,
                                                algo.num_block_sizes)
+
+    @staticmethod
+    def square_arrays(algo) -> float:
+        """N x N arrays of the peak-memory estimate (:func:`~.features.dual_peak_bytes`): 2.25,
+        as LSPI's LU and DPP's Cholesky without jittered tries measure; DPP overrides it."""
+        return 2.25
 
     def init(self, **hyper_overrides) -> DualState:
         """The state before iteration 0; keyword arguments override hyperparameters."""
@@ -363,6 +369,11 @@ class DppLinearLearner(DualGridLearner):
 
     name = "dpp"
 
+    @staticmethod
+    def square_arrays(algo) -> float:
+        """3.25 N x N arrays with jittered tries (the rebuilt system), 2.25 without."""
+        return 3.25 if algo.jitter_tries else 2.25
+
     def iteration(self, state: DualState, key: jax.Array):
         """One DPP iteration; returns ``(new_state, metrics)`` with KDPP's metric keys.
 
@@ -386,7 +397,8 @@ class DppLinearLearner(DualGridLearner):
             # diagonal by a gather (jnp.trace would make an N x N masked copy)
             k = jnp.arange(store.capacity)
             scale = (jnp.sum(system[k, k]) + (n - store.capacity)) / n
-            new_weights, info = ridge_dual_solve(system, y, scale, lambda: build()[0])
+            new_weights, info = ridge_dual_solve(system, y, scale, lambda: build()[0],
+                                                 self.algo.jitter_tries)
             fitted = dual_kernel_matvec(store, new_weights, kern, self.action_table,
                                         c.chunk_size, prec)
             sq = jnp.sum(y * y)

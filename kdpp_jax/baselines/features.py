@@ -218,22 +218,25 @@ def explicit_grid_features(states, actions, state_grid: RbfGrid, action_codes, m
     return feats
 
 
-def dual_peak_bytes(store_capacity: int, chunk_size: int, itemsize: int) -> int:
-    """Estimated peak memory of one dual iteration: 3.25 ``N x N`` arrays (the system, the copy
-    the factorisation runs in, and the system rebuilt for a jittered try, which XLA allocates
-    whether or not one runs) plus a few ``chunk x N`` kernel blocks. XLA's memory analysis of one
-    float64 iteration on the CPU (``docs/performance.md``): DPP 3.16 N^2 and LSPI 2.01 N^2 at N =
-    30720 and 40960, DPP 3.19 N^2 at 51200; it was 5.16 and 3.00 N^2 before the systems were
-    built on the leading block and factored without a kept copy."""
+def dual_peak_bytes(store_capacity: int, chunk_size: int, itemsize: int,
+                    square_arrays: float = 3.25) -> int:
+    """Estimated peak memory of one dual iteration: ``square_arrays`` ``N x N`` arrays plus a few
+    ``chunk x N`` kernel blocks. XLA's memory analysis of one float64 iteration on the CPU
+    (``docs/performance.md``): DPP 3.16 N^2 at N = 30720 and 40960 and 3.19 N^2 at 51200 (the
+    system, the copy its factorisation runs in, and the system rebuilt for a jittered try, which
+    XLA allocates whether or not one runs), 2.04 N^2 without jittered tries
+    (``algo.jitter_tries = 0``), LSPI 2.01 N^2; it was 5.16 (DPP) and 3.00 N^2 (LSPI) before the
+    systems were built on the leading block and factored without a kept copy. The learners pass
+    3.25 (DPP) and 2.25 (DPP without retries, LSPI)."""
     n = int(store_capacity)
-    return (13 * n * n // 4 + 4 * int(chunk_size) * n) * int(itemsize)
+    return int(square_arrays * n * n + 4 * int(chunk_size) * n) * int(itemsize)
 
 
 def check_dual_tractable(name: str, feature_count: int, store_capacity: int, chunk_size: int,
-                         itemsize: int, max_dual_gb: float) -> int:
+                         itemsize: int, max_dual_gb: float, square_arrays: float = 3.25) -> int:
     """Raises :class:`Intractable` when the dual system over ``store_capacity`` samples would need
     more than ``max_dual_gb`` (10^9 bytes); returns the estimate otherwise."""
-    need = dual_peak_bytes(store_capacity, chunk_size, itemsize)
+    need = dual_peak_bytes(store_capacity, chunk_size, itemsize, square_arrays)
     if need > max_dual_gb * 1e9:
         primal = feature_count * feature_count * int(itemsize)
         raise Intractable(
