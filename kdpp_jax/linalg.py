@@ -129,7 +129,13 @@ def check_cholesky_form(method: str) -> str:
     return method
 
 
-def cholesky_in_place(matrix) -> jax.Array:
+#: the largest float64 order :func:`cholesky_in_place` factors by one LAPACK call on the CPU,
+#: and the diagonal block of its blocked form above that
+CPU_POTRF_MAX = 15360
+CPU_POTRF_BLOCK = 8192
+
+
+def cholesky_in_place(matrix, block: int | None = None) -> jax.Array:
     """Lower Cholesky factor of a symmetric positive definite matrix with as few copies of it as
     XLA allows.
 
@@ -140,8 +146,49 @@ def cholesky_in_place(matrix) -> jax.Array:
     compiler then keeps one copy, for the factorisation that overwrites its operand (measured for
     the dual baselines' iterations, ``docs/performance.md``). For matrices symmetric entry by
     entry (those systems: the same products in the same order on both sides of the diagonal);
-    for one symmetric only up to rounding it gives the factor of its upper triangle."""
+    for one symmetric only up to rounding it gives the factor of one of its triangles.
+
+    On the CPU a float64 matrix above :data:`CPU_POTRF_MAX` rows (or any with ``block``) is
+    factored by :func:`right_looking_cholesky` in diagonal blocks of :data:`CPU_POTRF_BLOCK`
+    rows: the OpenBLAS 0.3.30 that jaxlib 0.10.2 calls through SciPy crashed (segmentation fault)
+    in a two-thread ``dpotrf`` of order 16383 and of 16384 on a 2-core Intel Xeon (order 15360
+    ran; with ``OPENBLAS_NUM_THREADS=1`` 16384 ran, in 38.9 s), and the dual baselines' blocks
+    reach 16384 rows. The blocked form took 37.8 s at 16384 there, about twice what one call
+    would (14.5 s for one call of order 14336, 29.6 s blocked in two): XLA's float64 matmuls on
+    the CPU are slower than OpenBLAS's (README "Baselines")."""
+    n = matrix.shape[0]
+    if block is None and (jax.default_backend() == "cpu" and matrix.dtype == jnp.float64
+                          and n > CPU_POTRF_MAX):
+        block = CPU_POTRF_BLOCK
+    if block is not None and n > block:
+        return right_looking_cholesky(matrix, block)
     return jax.lax.linalg.cholesky(matrix.T, symmetrize_input=False)
+
+
+def right_looking_cholesky(matrix, block: int) -> jax.Array:
+    """Lower Cholesky factor of a symmetric positive definite ``A (N, N)`` from its lower
+    triangle, by blocks of ``block`` columns updated in place: factor the diagonal block (one
+    LAPACK call of at most ``block`` rows), solve the panel below it against that factor, and
+    subtract the panel's products from the lower part of the trailing matrix one strip of
+    ``block`` rows at a time, so no temporary is larger than ``block x N``. Float64 matmuls at
+    full precision; the Python loops are unrolled (static slices, ``(N / block)^2 / 2`` strip
+    updates)."""
+    n = matrix.shape[0]
+    a = matrix
+    for j in range(0, n, block):
+        e = min(j + block, n)
+        diag = jax.lax.linalg.cholesky(a[j:e, j:e], symmetrize_input=False)  # its lower triangle
+        a = a.at[j:e, j:e].set(diag)
+        if e == n:
+            break
+        panel = jax.lax.linalg.triangular_solve(diag, a[e:, j:e], left_side=False, lower=True,
+                                                transpose_a=True)  # A_ij L_jj^-T
+        a = a.at[e:, j:e].set(panel)
+        for r in range(e, n, block):
+            stop = min(r + block, n)
+            update = jnp.matmul(panel[r - e:stop - e], panel[:stop - e].T, precision=HIGHEST)
+            a = a.at[r:stop, e:stop].add(-update)
+    return jnp.tril(a)
 
 
 def cholesky(matrix, precision=HIGHEST, method: str = "xla") -> jax.Array:

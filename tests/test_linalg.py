@@ -12,6 +12,7 @@ from kdpp_jax.linalg import (
     blocked_cholesky,
     blocked_lower_solve,
     blocked_lower_transposed_solve,
+    cholesky_in_place,
     lower_solve,
     uses_blocked,
 )
@@ -86,6 +87,24 @@ def test_blocked_cholesky_matches_float64_reference(x64, rng, block):
     ref = np.linalg.cholesky(spd)
     np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
     assert np.all(np.triu(got, 1) == 0)
+
+
+@pytest.mark.parametrize("block", [None, 16, 32, 70])  # one call, blocked twice, one call
+def test_in_place_cholesky_matches_float64_reference(x64, rng, block):
+    """The factor of the dual baselines' systems, as one call (from the upper triangle) and as
+    the right-looking blocked form the CPU takes above CPU_POTRF_MAX rows (from the lower one):
+    a symmetric matrix whose other triangle is garbage gives the same factor either way."""
+    a = rng.normal(size=(70, 75))
+    spd = a @ a.T / 75 + 1e-3 * np.eye(70)
+    ref = np.linalg.cholesky(spd)
+    blocked = block is not None and block < 70  # else one call
+    keep = np.tril(spd) if blocked else np.triu(spd)  # the triangle that form reads
+    messy = keep + (np.triu(rng.normal(size=spd.shape), 1) if blocked
+                    else np.tril(rng.normal(size=spd.shape), -1))
+    for m in (spd, messy):
+        got = np.asarray(jax.jit(lambda x: cholesky_in_place(x, block))(jnp.asarray(m)))
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+        assert np.all(np.triu(got, 1) == 0)
 
 
 def test_blocked_cholesky_fails_like_xla_and_jitter_recovers(x64, rng, monkeypatch):
