@@ -382,7 +382,6 @@ class DppLinearLearner(DualGridLearner):
         c, h, prec = self.config, state.hyper, self.precision
         tr, flat, samples, dropped = self._explore(state, key)
         kernel = self.state_kernel(samples)
-
         n = c.store_capacity
 
         def fit(store, weights):  # one regression on the leading block ``store`` (k rows)
