@@ -172,7 +172,9 @@ def right_looking_cholesky(matrix, block: int) -> jax.Array:
     subtract the panel's products from the lower part of the trailing matrix one strip of
     ``block`` rows at a time, so no temporary is larger than ``block x N``. Float64 matmuls at
     full precision; the Python loops are unrolled (static slices, ``(N / block)^2 / 2`` strip
-    updates)."""
+    updates). Unlike :func:`blocked_cholesky` (left-looking, its column blocks concatenated at
+    the end) it keeps one N x N array: XLA's memory analysis of `arm10`'s DPP iteration without
+    jittered tries on the CPU is 2.08 N^2 with it, 2.63 N^2 with :func:`blocked_cholesky`."""
     n = matrix.shape[0]
     a = matrix
     for j in range(0, n, block):

@@ -76,8 +76,7 @@ def cholesky_with_jitter(matrix, max_tries: int = 8, method: str = "xla", precis
     """Cholesky factor of an SPD matrix, adding diagonal jitter (1e-7, 1e-6, ... x ``scale``, by
     default the mean diagonal) until the factor is finite. Returns ``(L, SolveInfo)``; ``ok`` is
     false if every try failed (``max_tries = 0``: the first factorisation only). ``method`` is
-    the factorisation's form
-    (:func:`kdpp_jax.linalg.cholesky`, ``"in_place"`` included).
+    the factorisation's form (:func:`kdpp_jax.linalg.cholesky`, ``"in_place"`` included).
 
     ``rebuild``: a function that returns ``matrix`` again (rebuilding it from its data). With it
     the jittered tries, which run only if the first factorisation fails, factor ``rebuild()``

@@ -394,8 +394,8 @@ class DppLinearLearner(DualGridLearner):
             system, y, finite = build()
             # jitter steps of the whole capacity's system (its padding's diagonal is 1); the
             # diagonal by a gather (jnp.trace would make an N x N masked copy)
-            k = jnp.arange(store.capacity)
-            scale = (jnp.sum(system[k, k]) + (n - store.capacity)) / n
+            d = jnp.arange(store.capacity)
+            scale = (jnp.sum(system[d, d]) + (n - store.capacity)) / n
             new_weights, info = ridge_dual_solve(system, y, scale, lambda: build()[0],
                                                  self.algo.jitter_tries)
             fitted = dual_kernel_matvec(store, new_weights, kern, self.action_table,
