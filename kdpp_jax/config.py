@@ -93,6 +93,12 @@ class AlgoConfig:
     #: allocates for them whether or not one runs (3.16 -> 2.04 N^2 at N = 30720): a failed
     #: factorisation then keeps the previous state (``solve_ok`` false)
     jitter_tries: int = 8
+    #: DPP: keep the Cholesky factor of the dual system in the state and extend it by the new
+    #: samples' rows each iteration (the Gram matrix of stored samples never changes), instead of
+    #: refactoring it: B N^2 FLOPs instead of N^3 / 3, and one N x N array (the factor) instead of
+    #: 2-3. The state is then N x N per seed, so seeds run one after another as sub-runs
+    #: (``kdpp-train``); ``jitter_tries`` is unused (a failed extension keeps the previous state)
+    incremental_factor: bool = False
 
 
 @dataclasses.dataclass(frozen=True)

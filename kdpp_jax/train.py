@@ -128,11 +128,33 @@ def seed_batched(learner, fn, donate: bool = False):
     from kdpp_jax.blocks import SEED_AXIS
 
     donate_argnums = (0,) if donate else ()
-    if getattr(learner, "seed_batching", "vmap") == "map":
+    batching = getattr(learner, "seed_batching", "vmap")
+    if batching == "sequential":  # one seed per program (kdpp-train's sub-runs)
+        return jax.jit(one_seed(fn), donate_argnums=donate_argnums)
+    if batching == "map":
         return jax.jit(map_seeds_in_place(fn), donate_argnums=donate_argnums)
     # the axis name lets the leading-block switches pick one size for the batch
     # (kdpp_jax.blocks.on_leading_block)
     return jax.jit(jax.vmap(fn, axis_name=SEED_AXIS), donate_argnums=donate_argnums)
+
+
+def one_seed(fn):
+    """``fn(state, *rest) -> (new_state, metrics)`` over a leading seed axis of length 1: the
+    axis dropped and put back (reshapes, no copies; :func:`map_seeds_in_place` slices and
+    writes back the seed's state, which for an N x N factor in the state costs XLA two more
+    N x N buffers, measured)."""
+    import jax
+
+    def run(state, *rest):
+        def drop(x):
+            if x.shape[0] != 1:
+                raise ValueError(f"one seed per program, got a leading axis of {x.shape[0]}")
+            return x[0]
+
+        new, metrics = fn(*jax.tree_util.tree_map(drop, (state, *rest)))
+        return jax.tree_util.tree_map(lambda x: x[None], (new, metrics))
+
+    return run
 
 
 def map_seeds_in_place(fn):
@@ -403,7 +425,8 @@ def train(cfg: Config, out_dir: Path, label: str | None = "kdpp", quiet: bool = 
             signal.signal(sig, handler)
 
 
-def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoint_every) -> dict:
+def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoint_every,
+           seed_keys=None, final_checkpoint: bool = True) -> dict:
     import jax
 
     from kdpp_jax.baselines import Intractable
@@ -414,8 +437,12 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
     except Intractable as e:
         return _report_intractable(cfg, out_dir, label or out_dir.name, e, resume)
     k = cfg.run.seeds
+    if seed_keys is None and k > 1 and getattr(learner, "seed_batching", "") == "sequential":
+        return _train_seed_by_seed(cfg, out_dir, label, quiet, resume, force, stop, last_saved,
+                                   checkpoint_every)
     state = stack_states([learner.init()] * k)
-    seed_keys = jax.random.split(jax.random.PRNGKey(cfg.run.seed), k)
+    if seed_keys is None:
+        seed_keys = jax.random.split(jax.random.PRNGKey(cfg.run.seed), k)
     config_dict = cfg.to_dict()
 
     start, success_at, prior_wall = 0, None, 0.0
@@ -499,7 +526,7 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
     def after_iteration(t, state, success_at):
         done = t + 1 == cfg.kdpp.max_iterations or all(x is not None for x in success_at)
         due = checkpoint_every > 0 and (t + 1) % checkpoint_every == 0
-        if not (due or done or stop):
+        if not (due or (done and final_checkpoint) or stop):
             return
         extra = {
             "final_reward": final_reward, "test_return": test_return,
@@ -537,7 +564,9 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
         log.close()
         progress.close()
     wall_s = prior_wall + time.perf_counter() - t_start
-    final = jax.device_get(state)
+    # the counters only: a DPP state with a kept factor holds N x N per seed
+    final = jax.device_get(state._replace(**{f: None for f in state._fields if f not in (
+        "iteration", "rejected_full", "dropped_samples")}))
     iterations_run = int(np.max(final.iteration))
     summary = {
         "config": label,
@@ -566,6 +595,99 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
         "device": device_description(),
         **peak_memory(),
     }
+    _write_atomic(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+#: summary keys holding one entry per seed, concatenated over the sub-runs of
+#: :func:`_train_seed_by_seed`
+PER_SEED_KEYS = ("iterations_to_success", "final_reward", "test_return", "test_reached_iterations",
+                 "dictionary_size", "dictionary_full", "dictionary_rejected_full",
+                 "samples_dropped")
+
+
+def _train_seed_by_seed(cfg, out_dir, label, quiet, resume, force, stop, last_saved,
+                        checkpoint_every) -> dict:
+    """The seeds of a learner whose ``seed_batching`` is ``"sequential"`` (DPP with
+    ``algo.incremental_factor``: an N x N factor in each seed's state), one after another, each a
+    one-seed run in ``out_dir/seed-XX`` with the key it has in the batched run
+    (``split(PRNGKey(run.seed), seeds)[b]``), so only one seed's state is ever held. Then
+    ``out_dir`` gets what a batched run writes: ``metrics.jsonl`` (every sub-run's lines, with
+    their seed) and ``summary.json`` (the per-seed lists concatenated; ``wall_s`` the sum,
+    ``wall_s_per_iteration`` over the most iterations any seed ran, as for the batched run).
+
+    ``resume`` skips the sub-runs whose summary says completed (their config must be this one's,
+    unless ``force``) and resumes the first unfinished one from its checkpoint. A sub-run keeps no
+    checkpoint of its last iteration (N x N per seed; ``--checkpoint-every`` ones are kept)."""
+    import dataclasses
+
+    import jax
+
+    from kdpp_jax.checkpoint import list_checkpoints
+
+    k = cfg.run.seeds
+    keys = jax.random.split(jax.random.PRNGKey(cfg.run.seed), k)
+    one = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, seeds=1))
+    one_dict = json.loads(json.dumps(one.to_dict()))
+    label = label or out_dir.name
+    out_dir.mkdir(parents=True, exist_ok=True)
+    _write_atomic(out_dir / "config.json", json.dumps(cfg.to_dict(), indent=2) + "\n")
+    if not resume:  # no sub-run of an older run may pass for one of this run's
+        for old in out_dir.glob("seed-*/summary.json"):
+            old.unlink()
+    subs, rows = [], []
+    for b in range(k):
+        sub_dir = out_dir / f"seed-{b:02d}"
+        sub = _completed_sub_run(sub_dir, one_dict, force) if resume else None
+        if sub is None:
+            (sub_dir / "summary.json").unlink(missing_ok=True)  # until this one completes
+            sub = _train(one, sub_dir, f"{label} seed {b + 1}/{k}", quiet, resume, force, stop,
+                         last_saved, checkpoint_every, seed_keys=keys[b:b + 1],
+                         final_checkpoint=False)
+            if sub.get("status") != "completed":  # intractable: nothing ran for any seed
+                return _report_intractable_from(cfg, out_dir, label, sub)
+            for _, old in list_checkpoints(sub_dir):  # N x N per seed; the summary suffices
+                old.unlink()
+        subs.append(sub)
+        for line in (sub_dir / "metrics.jsonl").read_text().splitlines():
+            row = json.loads(line)
+            row["seed"] = b
+            rows.append(json.dumps(row))
+    _write_atomic(out_dir / "metrics.jsonl", "".join(r + "\n" for r in rows))
+    summary = dict(subs[0], config=label, seeds=k)
+    for key in PER_SEED_KEYS:
+        summary[key] = [x for sub in subs for x in sub[key]]
+    summary["success_rate"] = sum(s is not None for s in summary["iterations_to_success"]) / k
+    summary["reached_not_held"] = sum(sub["reached_not_held"] for sub in subs)
+    summary["iterations_run"] = max(sub["iterations_run"] for sub in subs)
+    summary["wall_s"] = sum(sub["wall_s"] for sub in subs)
+    summary["wall_s_per_iteration"] = summary["wall_s"] / summary["iterations_run"]
+    summary["numerical_faults"] = [dict(f, seed=b) for b, sub in enumerate(subs)
+                                   for f in sub["numerical_faults"]]
+    summary["peak_memory_bytes"] = max(sub["peak_memory_bytes"] for sub in subs)
+    summary["seeds_run"] = "one after another, each a sub-run in seed-XX/"
+    _write_atomic(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def _completed_sub_run(sub_dir: Path, config_dict: dict, force: bool) -> dict | None:
+    """The summary of a completed sub-run of :func:`_train_seed_by_seed` in ``sub_dir``, or None;
+    a completed one with another config raises :class:`ConfigError` unless ``force``."""
+    try:
+        summary = json.loads((sub_dir / "summary.json").read_text())
+        saved = json.loads((sub_dir / "config.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    if summary.get("status") != "completed":
+        return None
+    if saved != config_dict and not force:
+        raise ConfigError(f"--resume: {sub_dir} was run with another config (--force reuses it)")
+    return summary
+
+
+def _report_intractable_from(cfg: Config, out_dir: Path, label: str, sub: dict) -> dict:
+    """A sub-run's intractable summary as the whole run's (seeds and label set)."""
+    summary = dict(sub, config=label, seeds=cfg.run.seeds)
     _write_atomic(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary
 

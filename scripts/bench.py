@@ -18,6 +18,10 @@ Parts (all side by side on the same device, whose name heads the output):
   with the float32 errors against float64.
 * ``klspi`` (not in the default set): KLSPI's LSTD-Q normal equations over every stored sample,
   whitened each chunk (float32's order) against whitened once at the end (float64's), arm10-sized.
+* ``dpp`` (not in the default set): one DPP iteration (10-DOF arm, 20 x 50 samples, float64)
+  with T - 1 batches already stored, refactoring the dual system against keeping its Cholesky
+  factor and extending it (``algo.incremental_factor``), side by side, with the weights'
+  relative difference and XLA's memory analysis of each.
 * ``envs``: environment throughput (``scripts/bench_envs.py``).
 * ``e2e``: ``kdpp-train`` wall time per iteration and to success, one seed and 10 seeds.
 * ``seeds`` (not in the default set): 10 seeds in one program against one seed, every seed running
@@ -631,6 +635,91 @@ def bench_klspi(quick: bool, names=None) -> list[dict]:
 
 
 # ---------------------------------------------------------------------------------------------
+# DPP: refactoring the dual system against extending the kept factor
+
+#: iterations T of the 10-DOF arm's DPP (store capacity T x 1000 rounded up to 2048-sample chunks);
+#: the benchmarked iteration is the last, with (T - 1) x 1000 samples stored before it
+DPP_ITERATIONS = (8, 16)
+QUICK_DPP_ITERATIONS = (3,)
+
+
+def dpp_store_before_last(learner, iterations: int, seed: int = 0):
+    """A DPP state with the samples of ``iterations - 1`` uniform exploration batches stored,
+    weights 0 (the start of the benchmarked iteration; both forms get the same)."""
+    import jax
+
+    state, key = learner.init(), jax.random.PRNGKey(seed)
+    explore = jax.jit(lambda st, k: learner._explore(st, k)[2])
+    for t in range(iterations - 1):
+        state = state._replace(samples=explore(state, jax.random.fold_in(key, t)))
+    return state
+
+
+def factor_of_store(learner, state):
+    """The kept factor of ``state``'s stored samples (by one float64 Cholesky), as
+    :meth:`DppLinearLearner.iteration` with ``algo.incremental_factor`` keeps it."""
+    import jax
+    import jax.numpy as jnp
+
+    from kdpp_jax.baselines.dpp_linear import dpp_dual_system
+
+    h, c = state.hyper, learner.config
+    k = int(state.samples.count)
+    system, _, _ = jax.jit(lambda st: dpp_dual_system(
+        st, state.weights, learner.state_kernel(st), learner.action_table, h.gamma, h.eta,
+        h.sigma, c.chunk_size))(state.samples)
+    chol = jnp.linalg.cholesky(system[:k, :k])
+    del system
+    return state._replace(factor=state.factor.at[:k, :k].set(chol))
+
+
+def bench_dpp(quick: bool) -> list[dict]:
+    """The last iteration of the 10-DOF arm's DPP, refactoring against the kept factor."""
+    import jax
+    import jax.numpy as jnp
+
+    from envs.arm import PlanarArm
+    from kdpp_jax.baselines import DppLinearLearner
+    from kdpp_jax.config import AlgoConfig
+    from kdpp_jax.learner import LearnerConfig
+    from kdpp_jax.train import compiled_bytes
+
+    rows = []
+    for t_max in QUICK_DPP_ITERATIONS if quick else DPP_ITERATIONS:
+        cfg = LearnerConfig(num_trajectories=20, steps_per_trajectory=50, test_steps=50,
+                            max_iterations=t_max, chunk_size=256 if quick else 2048)
+        weights = {}
+        for form, algo in (("refactor", AlgoConfig(jitter_tries=0)),
+                           ("kept factor", AlgoConfig(incremental_factor=True))):
+            learner = DppLinearLearner(PlanarArm(10), cfg, algo, dtype=jnp.float64)
+            state = dpp_store_before_last(learner, t_max)
+            if algo.incremental_factor:
+                state = factor_of_store(learner, state)
+            start = int(state.samples.count)
+            step = jax.jit(learner.iteration).lower(state, jax.random.PRNGKey(1)).compile()
+            need = compiled_bytes(step)
+            t, first = timeit(lambda s, f=step: f(s, jax.random.PRNGKey(1)), state,
+                              repeats=2 if quick else 3, budget_s=120.0)
+            new, m = step(state, jax.random.PRNGKey(1))
+            weights[form] = np.asarray(new.weights)
+            n = cfg.store_capacity
+            rows.append(dict(bench="dpp", capacity=n, stored_before=start,
+                             stored_after=int(m["samples"]), form=form, seconds=t,
+                             first_call_s=first, xla_bytes=need,
+                             xla_square_arrays=need / (n * n * 8) if need else None,
+                             solve_ok=bool(m["solve_ok"])))
+            print(f"  dpp N={n} stored {start} {form:12s} {t:8.2f} s "
+                  f"({need / 1e9 if need else float('nan'):.2f} GB by XLA)", file=sys.stderr,
+                  flush=True)
+            del state, new, step
+        ref = weights["refactor"]
+        rows[-1]["rel_diff_vs_refactor"] = float(np.abs(weights["kept factor"] - ref).max()
+                                                 / np.abs(ref).max())
+        rows[-1]["speedup_vs_refactor"] = rows[-2]["seconds"] / rows[-1]["seconds"]
+    return rows
+
+
+# ---------------------------------------------------------------------------------------------
 # the learner at scale: N = 1e6 stored samples, M = 2e4 dictionary points
 
 def scale_inputs(n, m, b, new_points, ds, da, num_actions, chunk, dtype, seed=0):
@@ -856,6 +945,18 @@ def print_tables(device, ceilings, rows):
                   f"{r['dtype']} | {r['precision']} | {r['seconds'] * 1e3:.2f} | "
                   f"{r['floor_s'] * 1e3:.2f} | {r['fraction_of_floor']:.0%} | "
                   f"{r['rel_err_vs_float64']:.1e} |")
+    dpp = [r for r in rows if r["bench"] == "dpp"]
+    if dpp:
+        print("\nDPP iteration (10-DOF arm, float64), refactoring vs the kept factor")
+        print("\n| capacity N | stored before | form | time (s) | XLA memory (N^2 x 8 B) |"
+              " speed-up | weights rel. diff |")
+        print("|" + "---|" * 7)
+        for r in dpp:
+            sq = r["xla_square_arrays"]
+            print(f"| {r['capacity']} | {r['stored_before']} | {r['form']} | "
+                  f"{r['seconds']:.2f} | {'-' if sq is None else f'{sq:.2f}'} | "
+                  f"{r.get('speedup_vs_refactor', 1.0):.2f}x | "
+                  f"{r.get('rel_diff_vs_refactor', 0.0):.1e} |")
     upd = [r for r in rows if r["bench"] == "update"]
     if upd:
         s = upd[0]
@@ -948,7 +1049,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     parts = set(args.parts.split(","))
     unknown = parts - {"ceilings", "prefs", "update", "linalg", "klspi", "scale", "envs", "e2e",
-                       "seeds"}
+                       "seeds", "dpp"}
     if unknown:
         p.error(f"unknown parts {sorted(unknown)}")
 
@@ -976,6 +1077,8 @@ def main(argv=None) -> int:
         rows += bench_klspi(args.quick, args.sizes.split(",") if args.sizes else None)
     if "scale" in parts:
         rows += bench_scale(args.quick)
+    if "dpp" in parts:
+        rows += bench_dpp(args.quick)
     if "envs" in parts:
         import bench_envs
 

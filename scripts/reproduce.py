@@ -126,14 +126,25 @@ def shown_path(path: Path) -> str:
         return str(path)
 
 
+#: settings the grid adds for an algorithm: DPP keeps and extends its Cholesky factor (the same
+#: weights to rounding, about B N^2 instead of N^3 / 3 FLOPs per iteration and 1.28 instead of
+#: 2.08-3.25 N x N arrays; off in the library because a checkpoint then holds the N x N factor,
+#: and the grid checkpoints only on a signal)
+ALGO_SETS = {"dpp": ("algo.incremental_factor=true",)}
+
+
 def algo_override(algo: str) -> list[str]:
-    """``--set algo.name=<algo>``; left out for kdpp while the library has no [algo] section
-    (then KDPP is the only algorithm and the section name is refused)."""
+    """``--set algo.name=<algo>`` and the algorithm's :data:`ALGO_SETS`; left out for kdpp while
+    the library has no [algo] section (then KDPP is the only algorithm and the section name is
+    refused)."""
     from kdpp_jax import config
 
     if algo == "kdpp" and "algo" not in getattr(config, "SECTIONS", ()):
         return []
-    return ["--set", f"algo.name={algo}"]
+    out = ["--set", f"algo.name={algo}"]
+    for s in ALGO_SETS.get(algo, ()):
+        out += ["--set", s]
+    return out
 
 
 def train_command(arm: Arm, algo: str, seeds: int, run_dir: Path, sets,
@@ -163,9 +174,13 @@ def last_line(path: Path) -> str:
 
 
 def has_checkpoint(run_dir: Path) -> bool:
+    """Whether ``run_dir`` has something to continue: a checkpoint, or a sub-run of a run whose
+    seeds run one after another (``seed-XX/``: completed, or with a checkpoint)."""
     from kdpp_jax.checkpoint import list_checkpoints
 
-    return bool(list_checkpoints(run_dir))
+    subs = sorted(run_dir.glob("seed-*"))
+    return bool(list_checkpoints(run_dir)) or any(
+        (d / "summary.json").is_file() or list_checkpoints(d) for d in subs)
 
 
 def run_subprocess(argv, out, err, timeout, grace):

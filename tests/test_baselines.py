@@ -20,9 +20,13 @@ from kdpp_jax.baselines import (
 )
 from kdpp_jax.baselines.dpp_linear import (
     dpp_dual_system,
+    dpp_targets,
     dual_kernel_matvec,
+    extend_factor_rows,
+    factor_product,
     fit_on_leading_block,
     ridge_dual_solve,
+    solve_with_factor,
 )
 from kdpp_jax.baselines.features import (
     action_rbf_grid,
@@ -282,6 +286,50 @@ def test_jittered_tries_rebuild_the_system_and_the_block_uses_the_whole_scale(x6
     _, (_, ks) = jax.jit(jax.vmap(lambda st: fit_on_leading_block(
         fit, st, jnp.zeros(capacity), sizes)))(stores)
     assert list(np.asarray(ks)) == [48, 48]
+
+
+def test_kept_factor_grows_and_solves_as_a_float64_cholesky(x64, rng):
+    """extend_factor_rows, batch after batch of B = 7 rows (not a multiple of the 8-row blocks),
+    gives the rows of numpy's Cholesky factor of K + sigma^2 I on the samples so far, whatever the
+    factor holds past them (NaN here: never read), at every width that holds them; and
+    solve_with_factor and factor_product are numpy's solve and product on those rows, 0 past
+    them."""
+    n, b, block, sigma = 48, 7, 8, 0.1
+    a = rng.normal(size=(n, 5))
+    gram = np.exp(-0.5 * np.square(a[:, None] - a[None]).sum(-1))  # an RBF Gram matrix
+    system = gram + sigma**2 * np.eye(n)
+    factor = jnp.full((n, n), jnp.nan)
+    for start in range(0, n - b + 1, b):
+        rows = np.where(np.arange(n)[None, :] < start + b, gram[start:start + b], 0.0)
+        want = np.linalg.cholesky(system[:start + b, :start + b])[start:]
+        for width in range(-(-max(start, 1) // block) * block, n + 1, block):
+            new, ok = jax.jit(extend_factor_rows, static_argnums=(4, 5))(
+                factor, jnp.asarray(rows), start, sigma, width, block)
+            assert bool(ok)
+            np.testing.assert_allclose(new[:, :start + b], want, rtol=1e-10, atol=1e-12)
+            assert not np.any(np.asarray(new[:, start + b:]))
+        factor = factor.at[start:start + b].set(new)
+        m = start + b
+        y = jnp.asarray(np.where(np.arange(n) < m, rng.normal(size=n), 7.0))
+        got = jax.jit(solve_with_factor, static_argnums=3)(factor, y, m, block)
+        np.testing.assert_allclose(got[:m], np.linalg.solve(system[:m, :m], y[:m]), rtol=1e-9)
+        assert not np.any(np.asarray(got[m:]))
+        prod = jax.jit(factor_product, static_argnums=3)(factor, y, m, block)
+        np.testing.assert_allclose(prod[:m], system[:m, :m] @ y[:m], rtol=1e-10)
+        assert not np.any(np.asarray(prod[m:]))
+    bad = jnp.asarray(-np.eye(b, n))  # K22 + sigma^2 I not positive definite
+    _, ok = extend_factor_rows(jnp.zeros((n, n)), bad, 0, sigma, block, block)
+    assert not bool(ok)
+
+
+def test_dpp_targets_are_those_of_the_dual_system(x64, rng):
+    store, state_grid, table, _, _ = random_problem(rng)
+    kernel = store_state_kernel(store.obs, state_grid)
+    c = jnp.where(store.mask, jnp.asarray(rng.normal(size=32)), 0.0)
+    _, y, finite = dpp_dual_system(store, c, kernel, table, 0.9, 0.7, 0.1, 8)
+    y2, finite2 = dpp_targets(store, c, kernel, table, 0.9, 0.7, 8)
+    assert bool(finite) and bool(finite2)
+    np.testing.assert_array_equal(y, y2)
 
 
 def test_dual_lstdq_equals_primal_lstdq(x64, rng):
@@ -615,15 +663,43 @@ def test_dpp_without_jitter_tries_equals_the_default(baseline_runs):
     assert learner.peak_bytes_estimate - other.peak_bytes_estimate == n * n * 8
 
 
-def test_dpp_fault_keeps_the_whole_previous_state(x64):
-    """A NaN reward poisons the DPP targets: the iteration is flagged and nothing is stored."""
+def test_dpp_with_the_kept_factor_equals_refactoring(x64):
+    """algo.incremental_factor: 4 iterations of 24 samples (starts 0, 24, 48, 72: across the
+    16-row blocks) give the refactoring learner's weights and metrics to rounding; seeds run one
+    after another and the estimate counts 1.25 N x N arrays (the factor)."""
+    cfg = LearnerConfig(**dict(TINY_KDPP, max_iterations=4, chunk_size=16))
+    runs = {}
+    for inc in (False, True):
+        learner = DppLinearLearner(PlanarArm(2), cfg, AlgoConfig(incremental_factor=inc),
+                                   dtype=jnp.float64)
+        step, state, out = jax.jit(learner.iteration), learner.init(), []
+        for t in range(4):
+            state, m = step(state, train_keys(1, t)[0])
+            out.append((state.weights, m))
+        runs[inc] = learner, out
+    (whole, want), (kept, got) = runs[False], runs[True]
+    assert (whole.seed_batching, kept.seed_batching) == ("map", "sequential")
+    n = cfg.store_capacity
+    assert whole.peak_bytes_estimate - kept.peak_bytes_estimate == 2 * n * n * 8
+    for (w0, m0), (w1, m1) in zip(want, got, strict=True):
+        assert bool(m1["solve_ok"]) and not bool(m1["state_kept"])
+        np.testing.assert_allclose(w1, w0, rtol=1e-7, atol=1e-9 * np.abs(w0).max())
+        for key in ("test_return", "target_rms", "fit_residual", "samples"):
+            np.testing.assert_allclose(m1[key], m0[key], rtol=1e-7)
+
+
+@pytest.mark.parametrize("incremental", [False, True])
+def test_dpp_fault_keeps_the_whole_previous_state(x64, incremental):
+    """A NaN reward poisons the DPP targets: the iteration is flagged and nothing is stored
+    (with the kept factor too, whose rows past the count are then never read)."""
 
     class NanArm(PlanarArm):
         def step(self, state, action):
             nxt = super().step(state, action)
             return nxt._replace(reward=jnp.where(nxt.obs[0] > 0.1, jnp.nan, nxt.reward))
 
-    learner = DppLinearLearner(NanArm(2), LearnerConfig(**TINY_KDPP), ALGO, dtype=jnp.float64)
+    algo = AlgoConfig(policy_iterations=2, incremental_factor=incremental)
+    learner = DppLinearLearner(NanArm(2), LearnerConfig(**TINY_KDPP), algo, dtype=jnp.float64)
     state, m = jax.jit(learner.iteration)(learner.init(), jax.random.PRNGKey(0))
     assert not bool(m["targets_finite"]) and bool(m["state_kept"])
     assert int(state.samples.count) == 0 and int(state.iteration) == 1
@@ -683,6 +759,49 @@ def test_kdpp_train_runs_a_baseline(tmp_path, capsys, restore_x64, baseline_runs
     for row, m in zip(seed0, metrics, strict=True):
         np.testing.assert_allclose(row["test_return"], float(m["test_return"]), rtol=1e-9)
         np.testing.assert_allclose(row["target_rms"], float(m["target_rms"]), rtol=1e-9)
+
+
+def test_kdpp_train_runs_kept_factor_seeds_one_after_another(tmp_path, capsys, restore_x64):
+    """DPP with algo.incremental_factor: each seed a sub-run in seed-XX/ with its key of the
+    batched run, so the merged metrics and summary are the batched run's (to rounding); no
+    checkpoint is left; --resume skips the completed sub-runs and rewrites the same results."""
+    from kdpp_jax.train import main
+
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY_TOML)
+    args = [str(cfg), "--quiet", "--seeds", "2", "--set", "algo.name=dpp"]
+    runs = {}
+    for inc in ("false", "true"):
+        out = tmp_path / inc
+        assert main(args + ["--out", str(out), "--set", f"algo.incremental_factor={inc}"]) == 0
+        rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+        runs[inc] = (sorted(rows, key=lambda r: (r["seed"], r["iteration"])),
+                     json.loads((out / "summary.json").read_text()))
+    capsys.readouterr()
+    (rows0, sum0), (rows1, sum1) = runs["false"], runs["true"]
+    assert [(r["seed"], r["iteration"]) for r in rows1] == [(0, 0), (0, 1), (1, 0), (1, 1)]
+    for r0, r1 in zip(rows0, rows1, strict=True):
+        assert (r0["seed"], r0["iteration"]) == (r1["seed"], r1["iteration"])
+        for key in ("test_return", "target_rms", "final_reward"):
+            np.testing.assert_allclose(r1[key], r0[key], rtol=1e-7)
+    for key in ("seeds", "status", "feature_count", "iterations_to_success", "dictionary_size",
+                "samples_dropped", "iterations_run", "success_rate"):
+        assert sum1[key] == sum0[key], key
+    out = tmp_path / "true"
+    assert sorted(p.name for p in out.iterdir()) == [
+        "config.json", "metrics.jsonl", "seed-00", "seed-01", "summary.json"]
+    assert not list(out.glob("seed-*/ckpt-*"))
+    stamp = (out / "seed-00" / "metrics.jsonl").stat().st_mtime_ns
+    (out / "metrics.jsonl").unlink()
+    assert main(args + ["--resume", str(out), "--set", "algo.incremental_factor=true"]) == 0
+    assert (out / "seed-00" / "metrics.jsonl").stat().st_mtime_ns == stamp
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert rows == rows1
+    # a fresh run reruns every seed: an older completed sub-run does not pass for its own
+    bogus = json.loads((out / "seed-01" / "summary.json").read_text())
+    (out / "seed-01" / "summary.json").write_text(json.dumps(dict(bogus, final_reward=[1.0])))
+    assert main(args + ["--out", str(out), "--set", "algo.incremental_factor=true"]) == 0
+    assert json.loads((out / "summary.json").read_text())["final_reward"] == sum1["final_reward"]
 
 
 def test_kdpp_train_reports_intractable_and_bad_names(tmp_path, capsys, restore_x64):

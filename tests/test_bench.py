@@ -235,3 +235,18 @@ def test_klspi_bench_rows(x64):
     assert got["float64", "each chunk"]["rel_err_vs_float64"] == 0.0  # the reference itself
     assert got["float64", "once"]["rel_err_vs_float64"] < 1e-10
     assert 0 < got["float32", "each chunk"]["rel_err_vs_float64"] < 1e-2
+
+
+def test_dpp_bench_rows(x64):
+    """Both forms of the last DPP iteration on the same stored samples: solves succeed, the
+    kept factor's weights are the refactored ones to rounding, the ratio is the rows' own."""
+    import bench
+
+    rows = bench.bench_dpp(quick=True)
+    assert [r["form"] for r in rows] == ["refactor", "kept factor"]
+    ref, kept = rows
+    assert ref["stored_before"] == kept["stored_before"] > 0
+    assert kept["stored_after"] == kept["stored_before"] + 1000
+    assert all(r["solve_ok"] and r["seconds"] > 0 for r in rows)
+    assert kept["rel_diff_vs_refactor"] < 1e-8
+    assert kept["speedup_vs_refactor"] == ref["seconds"] / kept["seconds"]

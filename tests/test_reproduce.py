@@ -307,3 +307,17 @@ def test_resume_continues_a_stopped_combination_from_its_checkpoint(tmp_path):
     resumed = json.loads((run_dir / "summary.json").read_text())
     for key in ("iterations_to_success", "final_reward", "dictionary_size", "seeds"):
         assert resumed[key] == summary[key], key
+
+
+def test_a_run_of_seed_sub_runs_counts_as_resumable(tmp_path):
+    """--resume continues a run whose seeds run one after another (DPP with the kept factor)
+    once a sub-run completed or checkpointed, though its directory has no checkpoint itself."""
+    module = _reproduce_module()
+    run_dir = tmp_path / "arm10-dpp"
+    (run_dir / "seed-00").mkdir(parents=True)
+    assert not module.has_checkpoint(run_dir)
+    (run_dir / "seed-00" / "summary.json").write_text("{}")
+    assert module.has_checkpoint(run_dir)
+    (run_dir / "seed-00" / "summary.json").unlink()
+    (run_dir / "seed-00" / "ckpt-00003.npz").write_bytes(b"")
+    assert module.has_checkpoint(run_dir)

@@ -35,6 +35,12 @@ samples, its k x k system built at that size (:func:`fit_on_leading_block`,
 
 ``seed_batching = "map"``: the N x N temporaries are GBs per seed on the real configs, so seeds run
 one after another inside one program (``jax.lax.map``), never vmapped side by side.
+
+``algo.incremental_factor``: the Gram matrix of the stored samples never changes (the grid is
+fixed), so the Cholesky factor of ``K + sigma^2 I`` is kept in the state and extended by the new
+samples' rows (:func:`grow_factor`) instead of refactored, and each sweep solves against it
+(:func:`solve_with_factor`). ``seed_batching`` is then ``"sequential"``: each seed's state holds
+an N x N factor, so ``kdpp-train`` runs the seeds as one-seed programs, one after another.
 """
 
 from __future__ import annotations
@@ -44,7 +50,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-from jax.scipy.linalg import cho_solve
+from jax.scipy.linalg import cho_solve, solve_triangular
 
 from kdpp_jax.baselines.features import (
     action_rbf_grid,
@@ -81,6 +87,9 @@ class DualState(NamedTuple):
     rejected_full: jax.Array  # () int32, always 0 (the dual basis refuses nothing the store keeps)
     dropped_samples: jax.Array  # () int32, transitions refused by a full sample store, cumulative
     hyper: Hyperparameters
+    #: DPP with ``algo.incremental_factor``: ``(N, N)`` lower Cholesky factor of ``K + sigma^2 I``
+    #: on the stored samples in its leading rows (the rest is never read); None otherwise
+    factor: jax.Array | None = None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -172,6 +181,39 @@ def iteration_metrics(env, state, new_state, good, tr, test, test_metrics, final
 # The DPP pieces
 
 
+def chunk_targets(store: SampleStore, i, w, state_kernel: Callable, gamma, eta, chunk_size: int,
+                  precision=HIGHEST):
+    """DPP targets (Eq. 9) of chunk ``i`` of the store under the dual action weights ``w``
+    (``(|A|, N)``, :func:`~.features.dual_action_weights`). Returns ``(action, valid, state
+    kernel (c, N) of the chunk against the store, targets (c,), 0 past the count)``."""
+    obs, act, rew, nxt, valid = store_chunk(store, i, chunk_size)
+    ks = state_kernel(obs)  # (c, N)
+    psi_s = jnp.matmul(ks, w.T, precision=precision)  # (c, A)
+    psi_next = dual_preferences(state_kernel, nxt, w, precision)  # (c, A)
+    psi_sa = jnp.take_along_axis(psi_s, act[:, None], axis=1)[:, 0]
+    y_i = jnp.where(valid, dpp_target(psi_sa, psi_s, psi_next, rew, gamma, eta), 0.0)
+    return act, valid, ks, y_i
+
+
+def dpp_targets(store: SampleStore, c, state_kernel: Callable, action_table, gamma, eta,
+                chunk_size: int, precision=HIGHEST):
+    """DPP targets (Eq. 9) of every stored sample under the dual weights ``c``, ``chunk_size``
+    rows at a time, without the system (:func:`dpp_dual_system` builds both). Returns ``(y (N,),
+    0 on padding; whether every target is finite)``."""
+    w = dual_action_weights(c, store.action, action_table, store.mask)  # (A, N)
+    num_chunks = filled_chunks(store, chunk_size)
+
+    def body(carry):
+        i, y, finite = carry
+        _, _, _, y_i = chunk_targets(store, i, w, state_kernel, gamma, eta, chunk_size, precision)
+        y = jax.lax.dynamic_update_slice_in_dim(y, y_i, i * chunk_size, axis=0)
+        return i + 1, y, finite & jnp.all(jnp.isfinite(y_i))
+
+    init = (jnp.zeros((), jnp.int32), jnp.zeros((store.capacity,), c.dtype), jnp.array(True))
+    _, y, finite = jax.lax.while_loop(lambda s: s[0] < num_chunks, body, init)
+    return y, finite
+
+
 def dpp_dual_system(store: SampleStore, c, state_kernel: Callable, action_table, gamma, eta, sigma,
                     chunk_size: int, precision=HIGHEST):
     """DPP targets (Eq. 9) under the dual weights ``c`` and the ridge system of Eq. 13.
@@ -195,12 +237,8 @@ def dpp_dual_system(store: SampleStore, c, state_kernel: Callable, action_table,
 
     def body(carry):
         i, system, y, finite = carry
-        obs, act, rew, nxt, valid = store_chunk(store, i, chunk_size)
-        ks = state_kernel(obs)  # (c, N)
-        psi_s = jnp.matmul(ks, w.T, precision=precision)  # (c, A)
-        psi_next = dual_preferences(state_kernel, nxt, w, precision)  # (c, A)
-        psi_sa = jnp.take_along_axis(psi_s, act[:, None], axis=1)[:, 0]
-        y_i = jnp.where(valid, dpp_target(psi_sa, psi_s, psi_next, rew, gamma, eta), 0.0)
+        act, valid, ks, y_i = chunk_targets(store, i, w, state_kernel, gamma, eta, chunk_size,
+                                            precision)
         block = jnp.where(valid[:, None] & mask[None, :],
                           ks * action_table[act][:, store.action], 0.0)  # (c, N) rows of K
         system = jax.lax.dynamic_update_slice_in_dim(system, block, i * chunk_size, axis=0)
@@ -225,6 +263,170 @@ def ridge_dual_solve(system, y, jitter_scale=None, rebuild: Callable | None = No
     chol, info = cholesky_with_jitter(system, jitter_tries, method="in_place", scale=jitter_scale,
                                       rebuild=rebuild)
     return cho_solve((chol, True), y), info
+
+
+def new_kernel_rows(store: SampleStore, start, num_rows: int, state_kernel: Callable,
+                    action_table) -> jax.Array:
+    """Rows ``[start, start + num_rows)`` of K over the stored columns (0 past the count),
+    ``(num_rows, N)``: the kernel rows of the samples appended at ``start``."""
+    obs = jax.lax.dynamic_slice_in_dim(store.obs, start, num_rows, axis=0)
+    act = jax.lax.dynamic_slice_in_dim(store.action, start, num_rows, axis=0)
+    rows = state_kernel(obs) * action_table[act][:, store.action]
+    return jnp.where(store.mask[None, :], rows, 0.0)
+
+
+def extend_factor_rows(factor, rows, start, sigma, width: int, block: int,
+                       precision=HIGHEST) -> tuple[jax.Array, jax.Array]:
+    """The rows ``[start, start + B)`` of the lower Cholesky factor of ``K + sigma^2 I`` once B
+    samples join the ``start`` already factored.
+
+    The Gram matrix of the stored samples never changes (the grid features are fixed), so the
+    factor ``L`` of iteration t is the leading block of that of iteration t + 1:
+
+        [K11 + s^2 I   K21^T      ]   [L11  0  ] [L11^T  X^T  ]
+        [K21           K22 + s^2 I] = [X    L22] [0      L22^T],
+
+    ``X = K21 L11^-T`` (blocked forward substitution, ``block`` columns at a time, the
+    off-diagonal products as matmuls) and ``L22 = chol(K22 + s^2 I - X X^T)``. ``B N start``
+    FLOPs against the ``N^3 / 3`` of a whole factorisation (N = 30720, B = 1000: a 10th).
+
+    Args:
+      factor: ``(N, N)``, the factor of the first ``start`` samples in its leading rows (the
+        rows past them are not read).
+      rows: ``(B, N)`` kernel rows of the new samples, columns past ``start + B`` zero
+        (:func:`new_kernel_rows`); ``start + B <= N``.
+      width: static columns of ``X`` worked on, ``start <= width <= N``, a multiple of ``block``
+        (a leading-block size).
+    Returns:
+      ``(new rows (B, N), whether L22 is finite)``.
+    """
+    n = factor.shape[0]
+    b = rows.shape[0]
+    if width % block or width > n:
+        raise ValueError(f"width {width} must be a multiple of {block} and at most {n}")
+    cols = jnp.arange(width)
+    k21 = jnp.where(cols[None, :] < start, rows[:, :width], 0.0)
+
+    start = jnp.asarray(start, jnp.int32)
+
+    def body(j, xt):  # X^T, (width, B)
+        s = (j * block).astype(jnp.int32)
+        live = s + jnp.arange(block) < start  # rows of L11 (past start: anything, unread)
+        lrow = jax.lax.dynamic_slice(factor, (s, jnp.int32(0)), (block, width))
+        lrow = jnp.where(live[:, None], lrow, 0.0)
+        # (block, B), L11's rows times X^T: columns >= s of X are still 0
+        rhs = (jax.lax.dynamic_slice_in_dim(k21t, s, block, axis=0)
+               - jnp.matmul(lrow, xt, precision=precision))
+        diag = jax.lax.dynamic_slice_in_dim(lrow, s, block, axis=1)
+        diag = jnp.where(live[:, None] & live[None, :], diag, jnp.eye(block, dtype=diag.dtype))
+        return jax.lax.dynamic_update_slice_in_dim(
+            xt, solve_triangular(diag.T, rhs, lower=False, trans="T"), s, axis=0)
+
+    k21t = k21.T
+    x = jax.lax.fori_loop(0, (start + block - 1) // block, body,
+                          jnp.zeros((width, b), rows.dtype)).T
+    k22 = jax.lax.dynamic_slice_in_dim(rows, start, b, axis=1)
+    s22 = (k22 + jnp.square(sigma).astype(rows.dtype) * jnp.eye(b, dtype=rows.dtype)
+           - jnp.matmul(x, x.T, precision=precision))
+    l22 = jnp.linalg.cholesky(s22)
+    out = jax.lax.dynamic_update_slice_in_dim(jnp.pad(x, ((0, 0), (0, n - width))), l22, start,
+                                              axis=1)
+    return out, jnp.all(jnp.isfinite(l22))
+
+
+def solve_with_factor(factor, y, count, block: int, precision=HIGHEST) -> jax.Array:
+    """``(L L^T)^-1 y`` on the first ``count`` rows for the kept factor ``L (N, N)`` of
+    :func:`grow_factor`, 0 past them (whatever L holds there), by blocked forward and back
+    substitution over the ``ceil(count / block)`` filled row blocks: ``block x N`` row slices of
+    L and matrix-vector products. Why not ``cho_solve``: XLA's triangular solve wants L
+    column-major and copies the whole factor to get it (measured: 3.13 N^2 of temporaries)."""
+    n = factor.shape[0]
+    count = jnp.asarray(count, jnp.int32)
+    num_blocks = (count + block - 1) // block
+    zero = jnp.int32(0)
+    inside = jnp.arange(n) < count
+    y = jnp.where(inside, y, 0.0)
+
+    def row_block(s):  # rows s..s+block of L and its diagonal block, the identity past count
+        rows = jax.lax.dynamic_slice(factor, (s, zero), (block, n))
+        diag = jax.lax.dynamic_slice_in_dim(rows, s, block, axis=1)
+        live = (s + jnp.arange(block)) < count
+        diag = jnp.where(live[:, None] & live[None, :], diag, jnp.eye(block, dtype=diag.dtype))
+        return jnp.where(live[:, None], rows, 0.0), diag
+
+    def forward(j, z):  # z_j = L_jj^-1 (y_j - L_j,<j z_<j); z is 0 from row j * block on
+        s = (j * block).astype(jnp.int32)
+        rows, diag = row_block(s)
+        r = jax.lax.dynamic_slice_in_dim(y, s, block) - jnp.matmul(rows, z, precision=precision)
+        return jax.lax.dynamic_update_slice_in_dim(
+            z, solve_triangular(diag.T, r, lower=False, trans="T"), s, axis=0)
+
+    def backward(i, carry):  # x_j = L_jj^-T r_j, then r_<j -= L_j,<j^T x_j (row slices only)
+        x, r = carry
+        s = ((num_blocks - 1 - i) * block).astype(jnp.int32)
+        rows, diag = row_block(s)
+        xj = solve_triangular(diag.T, jax.lax.dynamic_slice_in_dim(r, s, block), lower=False)
+        r = r - jnp.where(jnp.arange(n) < s, jnp.matmul(xj, rows, precision=precision), 0.0)
+        return jax.lax.dynamic_update_slice_in_dim(x, xj, s, axis=0), r
+
+    z = jax.lax.fori_loop(0, num_blocks, forward, jnp.zeros_like(y))
+    x, _ = jax.lax.fori_loop(0, num_blocks, backward, (jnp.zeros_like(y), z))
+    return jnp.where(inside, x, 0.0)
+
+
+def factor_product(factor, v, count, block: int, precision=HIGHEST) -> jax.Array:
+    """``L L^T v`` on the first ``count`` rows for the kept factor ``L`` (0 past them), by
+    ``block x N`` row slices: ``K v = L L^T v - sigma^2 v`` without the kernel pass that
+    :func:`dual_kernel_matvec` makes (a fitted-values diagnostic at the cost of two matrix-vector
+    products)."""
+    n = factor.shape[0]
+    count = jnp.asarray(count, jnp.int32)
+    num_blocks = (count + block - 1) // block
+    zero = jnp.int32(0)
+    inside = jnp.arange(n) < count
+
+    def rows_at(j):
+        s = (j * block).astype(jnp.int32)
+        live = (s + jnp.arange(block)) < count
+        rows = jax.lax.dynamic_slice(factor, (s, zero), (block, n))
+        return s, jnp.where(live[:, None] & inside[None, :], rows, 0.0)
+
+    def transposed(j, u):  # u = L^T v, one row block's share at a time
+        s, rows = rows_at(j)
+        return u + jnp.matmul(jax.lax.dynamic_slice_in_dim(v, s, block), rows,
+                              precision=precision)
+
+    def lower(j, w):  # w = L u, block by block
+        s, rows = rows_at(j)
+        return jax.lax.dynamic_update_slice_in_dim(
+            w, jnp.matmul(rows, u, precision=precision), s, axis=0)
+
+    v = jnp.where(inside, v, 0.0)
+    u = jax.lax.fori_loop(0, num_blocks, transposed, jnp.zeros_like(v))
+    return jnp.where(inside, jax.lax.fori_loop(0, num_blocks, lower, jnp.zeros_like(v)), 0.0)
+
+
+def grow_factor(factor, store: SampleStore, start, num_new: int, state_kernel: Callable,
+                action_table, sigma, sizes: tuple[int, ...], block: int, precision=HIGHEST):
+    """Extends the factor of the first ``start`` stored samples by the ``num_new`` appended at
+    ``start`` (:func:`extend_factor_rows` at the smallest width in ``sizes`` holding ``start``).
+
+    ``store.count`` is ``start + num_new`` if they were appended, else ``start`` (a full store):
+    the factor is then left alone. Only the rows before the count are read, ever
+    (:func:`extend_factor_rows`, :func:`solve_with_factor`): the rows past it may hold anything
+    (the zeros of the start, or the rows of an iteration whose state was not kept), so a faulty
+    iteration keeps its previous state without writing the factor back (an N x N copy).
+    Returns ``(factor, whether the new rows are finite)``."""
+    appended = store.count > start
+    offset = jnp.where(appended, start, 0)
+    rows = new_kernel_rows(store, offset, num_new, state_kernel, action_table)
+    new, ok = on_leading_block(
+        lambda k: extend_factor_rows(factor, rows, offset, sigma, k, block, precision),
+        start, sizes)
+    before = jax.lax.dynamic_slice_in_dim(factor, offset, num_new, axis=0)
+    factor = jax.lax.dynamic_update_slice_in_dim(factor, jnp.where(appended, new, before),
+                                                 offset, axis=0)
+    return factor, ok | ~appended
 
 
 def fit_on_leading_block(fit: Callable, store: SampleStore, c, sizes: tuple[int, ...]):
@@ -369,15 +571,35 @@ class DppLinearLearner(DualGridLearner):
 
     name = "dpp"
 
+    def __init__(self, env: Any, config: LearnerConfig, algo, precision=HIGHEST,
+                 dtype=jnp.float32):
+        super().__init__(env, config, algo, precision, dtype)
+        if algo.incremental_factor:
+            #: the state holds an N x N factor per seed: seeds run one after another, each in
+            #: its own program (``kdpp-train`` runs them as sub-runs), so only one is held
+            self.seed_batching = "sequential"
+
     @staticmethod
     def square_arrays(algo) -> float:
-        """3.25 N x N arrays with jittered tries (the rebuilt system), 2.25 without."""
+        """3.25 N x N arrays with jittered tries (the rebuilt system), 2.25 without, 1.25 with
+        the factor kept and extended (``algo.incremental_factor``: the state's factor)."""
+        if algo.incremental_factor:
+            return 1.25
         return 3.25 if algo.jitter_tries else 2.25
+
+    def init(self, **hyper_overrides) -> DualState:
+        state = super().init(**hyper_overrides)
+        if not self.algo.incremental_factor:
+            return state
+        n = self.config.store_capacity  # zeros: rows past the count are never read
+        return state._replace(factor=jnp.zeros((n, n), self.dtype))
 
     def iteration(self, state: DualState, key: jax.Array):
         """One DPP iteration; returns ``(new_state, metrics)`` with KDPP's metric keys.
 
         ``fit_residual`` is ``|K c - y| / |y|`` on the stored samples (K c rebuilt by chunks)."""
+        if self.algo.incremental_factor:
+            return self._iteration_on_kept_factor(state, key)
         self.trace_count += 1
         c, h, prec = self.config, state.hyper, self.precision
         tr, flat, samples, dropped = self._explore(state, key)
@@ -433,4 +655,63 @@ class DppLinearLearner(DualGridLearner):
             targets_finite=targets_finite, solve_ok=solve_ok, target_sq=target_sq,
             policy_entropy=policy_entropy,
             fit_residual=fit_residual, solve_jitter=jitter)
+        return new_state, metrics
+
+    def _iteration_on_kept_factor(self, state: DualState, key: jax.Array):
+        """The iteration with ``algo.incremental_factor``: the factor of ``K + sigma^2 I`` is
+        extended by the new samples' rows (:func:`grow_factor`) instead of refactored, and each
+        sweep is a target pass and two triangular solves against it. Same arithmetic as the
+        refactoring iteration up to rounding (tested); no jittered tries: a failed extension
+        keeps the previous state (``solve_ok`` false)."""
+        self.trace_count += 1
+        c, h, prec = self.config, state.hyper, self.precision
+        tr, flat, samples, dropped = self._explore(state, key)
+        kernel = self.state_kernel(samples)
+        n, start = c.store_capacity, state.samples.count
+        factor, grown = grow_factor(
+            state.factor, samples, start, flat.obs.shape[0], kernel, self.action_table, h.sigma,
+            self.block_sizes, c.chunk_size, prec)
+
+        def on_block(fn):  # fn(store_k, k) -> (k,) vector, padded to the capacity
+            def run_at(k):
+                out, aux = fn(leading_samples(samples, k), k)
+                return jnp.pad(out, (0, n - k)), aux
+            return on_leading_block(run_at, samples.count, self.block_sizes)
+
+        def sweep(_, carry):
+            weights, finite, _, _ = carry
+            y, finite_i = on_block(lambda st, k: dpp_targets(
+                st, weights[:k], self.state_kernel(st), self.action_table, h.gamma, h.eta,
+                c.chunk_size, prec))
+            new_weights = solve_with_factor(factor, y, samples.count, c.chunk_size, prec)
+            # K c = L L^T c - sigma^2 c: no kernel pass for the diagnostic
+            fitted = (factor_product(factor, new_weights, samples.count, c.chunk_size, prec)
+                      - jnp.square(h.sigma) * new_weights)
+            sq = jnp.sum(y * y)
+            residual = jnp.sqrt(jnp.sum(jnp.square(fitted - y))
+                                / jnp.maximum(sq, jnp.finfo(self.dtype).tiny))
+            good = finite_i & grown & jnp.all(jnp.isfinite(new_weights))
+            return jnp.where(good, new_weights, weights), finite & finite_i, sq, residual
+
+        zero = jnp.zeros((), self.dtype)
+        weights, targets_finite, target_sq, fit_residual = jax.lax.fori_loop(
+            0, c.sweeps, sweep, (state.weights, jnp.array(True), zero, zero))
+        solve_ok = grown & jnp.all(jnp.isfinite(weights))
+
+        prefs = self.preferences_fn(samples, weights, kernel)
+        test, test_metrics, final = greedy_test_rollout(self.env, prefs, c.test_steps)
+        policy_entropy = jnp.mean(boltzmann_entropy(prefs(entropy_sample(flat.obs)), h.eta))
+        good = targets_finite & solve_ok & samples_finite(flat)
+        # a faulty iteration keeps the previous state but the grown factor: its rows past the
+        # kept count are never read (grow_factor), and an N x N select would copy it
+        new_state = DualState(weights, samples, state.iteration + 1, state.rejected_full,
+                              state.dropped_samples + dropped, h)
+        new_state = keep_state_on_fault(new_state, state._replace(factor=None), good)
+        new_state = new_state._replace(factor=factor)
+        metrics = iteration_metrics(
+            self.env, state, new_state, good, tr, test, test_metrics, final, samples,
+            dictionary_size=samples.count, dictionary_added=samples.count - state.samples.count,
+            dictionary_full=False, targets_finite=targets_finite, solve_ok=solve_ok,
+            target_sq=target_sq, policy_entropy=policy_entropy, fit_residual=fit_residual,
+            solve_jitter=zero)
         return new_state, metrics

@@ -226,8 +226,9 @@ def dual_peak_bytes(store_capacity: int, chunk_size: int, itemsize: int,
     system, the copy its factorisation runs in, and the system rebuilt for a jittered try, which
     XLA allocates whether or not one runs), 2.04 N^2 without jittered tries
     (``algo.jitter_tries = 0``), LSPI 2.01 N^2; it was 5.16 (DPP) and 3.00 N^2 (LSPI) before the
-    systems were built on the leading block and factored without a kept copy. The learners pass
-    3.25 (DPP) and 2.25 (DPP without retries, LSPI)."""
+    systems were built on the leading block and factored without a kept copy; DPP keeping its
+    factor (``algo.incremental_factor``) 1.28 N^2 at N = 30720. The learners pass 3.25 (DPP),
+    2.25 (DPP without retries, LSPI) and 1.25 (DPP keeping its factor)."""
     n = int(store_capacity)
     return int(square_arrays * n * n + 4 * int(chunk_size) * n) * int(itemsize)
 
