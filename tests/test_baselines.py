@@ -24,6 +24,7 @@ from kdpp_jax.baselines.dpp_linear import (
     dual_kernel_matvec,
     extend_factor_rows,
     factor_product,
+    factor_tiers,
     fit_on_leading_block,
     ridge_dual_solve,
     solve_with_factor,
@@ -51,7 +52,7 @@ from kdpp_jax.dictionary import leading_slots
 from kdpp_jax.platform import batched_lapack_can_deadlock
 from kdpp_jax.config import AlgoConfig
 from kdpp_jax.dictionary import empty_dictionary
-from kdpp_jax.kernels import KernelParams
+from kdpp_jax.kernels import HIGHEST, KernelParams
 from kdpp_jax.learner import LearnerConfig, make_learner
 from kdpp_jax.preferences import action_preferences
 from kdpp_jax.samples import SampleStore
@@ -291,7 +292,8 @@ def test_jittered_tries_rebuild_the_system_and_the_block_uses_the_whole_scale(x6
 def test_kept_factor_grows_and_solves_as_a_float64_cholesky(x64, rng):
     """extend_factor_rows, batch after batch of B = 7 rows (not a multiple of the 8-row blocks),
     gives the rows of numpy's Cholesky factor of K + sigma^2 I on the samples so far, whatever the
-    factor holds past them (NaN here: never read), at every width that holds them; and
+    factor holds past them (NaN here: never read), at every width that holds them, in one tier or
+    three; and
     solve_with_factor and factor_product are numpy's solve and product on those rows, 0 past
     them."""
     n, b, block, sigma = 48, 7, 8, 0.1
@@ -303,11 +305,12 @@ def test_kept_factor_grows_and_solves_as_a_float64_cholesky(x64, rng):
         rows = np.where(np.arange(n)[None, :] < start + b, gram[start:start + b], 0.0)
         want = np.linalg.cholesky(system[:start + b, :start + b])[start:]
         for width in range(-(-max(start, 1) // block) * block, n + 1, block):
-            new, ok = jax.jit(extend_factor_rows, static_argnums=(4, 5))(
-                factor, jnp.asarray(rows), start, sigma, width, block)
-            assert bool(ok)
-            np.testing.assert_allclose(new[:, :start + b], want, rtol=1e-10, atol=1e-12)
-            assert not np.any(np.asarray(new[:, start + b:]))
+            for tiers in (None, factor_tiers(width, block, 3)):
+                new, ok = jax.jit(extend_factor_rows, static_argnums=(4, 5, 6, 7))(
+                    factor, jnp.asarray(rows), start, sigma, width, block, HIGHEST, tiers)
+                assert bool(ok)
+                np.testing.assert_allclose(new[:, :start + b], want, rtol=1e-10, atol=1e-12)
+                assert not np.any(np.asarray(new[:, start + b:]))
         factor = factor.at[start:start + b].set(new)
         m = start + b
         y = jnp.asarray(np.where(np.arange(n) < m, rng.normal(size=n), 7.0))

@@ -276,7 +276,8 @@ def new_kernel_rows(store: SampleStore, start, num_rows: int, state_kernel: Call
 
 
 def extend_factor_rows(factor, rows, start, sigma, width: int, block: int,
-                       precision=HIGHEST) -> tuple[jax.Array, jax.Array]:
+                       precision=HIGHEST, tiers: tuple[int, ...] | None = None
+                       ) -> tuple[jax.Array, jax.Array]:
     """The rows ``[start, start + B)`` of the lower Cholesky factor of ``K + sigma^2 I`` once B
     samples join the ``start`` already factored.
 
@@ -287,8 +288,10 @@ def extend_factor_rows(factor, rows, start, sigma, width: int, block: int,
         [K21           K22 + s^2 I] = [X    L22] [0      L22^T],
 
     ``X = K21 L11^-T`` (blocked forward substitution, ``block`` columns at a time, the
-    off-diagonal products as matmuls) and ``L22 = chol(K22 + s^2 I - X X^T)``. ``B N start``
-    FLOPs against the ``N^3 / 3`` of a whole factorisation (N = 30720, B = 1000: a 10th).
+    off-diagonal products as matmuls) and ``L22 = chol(K22 + s^2 I - X X^T)``. Block j's matmul
+    runs over the columns of the smallest of ``tiers`` past it (static widths), about ``B start^2``
+    FLOPs in all with enough tiers (``2 B width start`` with the one tier ``width``), against the
+    ``start^3 / 3`` of refactoring.
 
     Args:
       factor: ``(N, N)``, the factor of the first ``start`` samples in its leading rows (the
@@ -297,34 +300,43 @@ def extend_factor_rows(factor, rows, start, sigma, width: int, block: int,
         (:func:`new_kernel_rows`); ``start + B <= N``.
       width: static columns of ``X`` worked on, ``start <= width <= N``, a multiple of ``block``
         (a leading-block size).
+      tiers: increasing multiples of ``block`` ending at ``width`` (default ``(width,)``).
     Returns:
       ``(new rows (B, N), whether L22 is finite)``.
     """
     n = factor.shape[0]
     b = rows.shape[0]
-    if width % block or width > n:
-        raise ValueError(f"width {width} must be a multiple of {block} and at most {n}")
-    cols = jnp.arange(width)
-    k21 = jnp.where(cols[None, :] < start, rows[:, :width], 0.0)
-
+    tiers = (width,) if tiers is None else tuple(tiers)
+    if width % block or width > n or tiers[-1] != width or any(
+            t % block or t <= u for t, u in zip(tiers, (0,) + tiers[:-1])):
+        raise ValueError(f"width {width} and tiers {tiers} must be increasing multiples of "
+                         f"{block} ending at the width, at most {n}")
     start = jnp.asarray(start, jnp.int32)
+    k21t = jnp.where(jnp.arange(width)[:, None] < start, rows[:, :width].T, 0.0)  # (width, B)
 
-    def body(j, xt):  # X^T, (width, B)
-        s = (j * block).astype(jnp.int32)
-        live = s + jnp.arange(block) < start  # rows of L11 (past start: anything, unread)
-        lrow = jax.lax.dynamic_slice(factor, (s, jnp.int32(0)), (block, width))
-        lrow = jnp.where(live[:, None], lrow, 0.0)
-        # (block, B), L11's rows times X^T: columns >= s of X are still 0
-        rhs = (jax.lax.dynamic_slice_in_dim(k21t, s, block, axis=0)
-               - jnp.matmul(lrow, xt, precision=precision))
-        diag = jax.lax.dynamic_slice_in_dim(lrow, s, block, axis=1)
-        diag = jnp.where(live[:, None] & live[None, :], diag, jnp.eye(block, dtype=diag.dtype))
-        return jax.lax.dynamic_update_slice_in_dim(
-            xt, solve_triangular(diag.T, rhs, lower=False, trans="T"), s, axis=0)
+    def body_at(w):
+        def body(j, xt):  # X^T, (width, B); its rows >= s are still 0
+            s = (j * block).astype(jnp.int32)
+            live = s + jnp.arange(block) < start  # rows of L11 (past start: anything, unread)
+            lrow = jax.lax.dynamic_slice(factor, (s, jnp.int32(0)), (block, w))
+            lrow = jnp.where(live[:, None], lrow, 0.0)
+            rhs = (jax.lax.dynamic_slice_in_dim(k21t, s, block, axis=0)
+                   - jnp.matmul(lrow, xt[:w], precision=precision))  # (block, B)
+            diag = jax.lax.dynamic_slice_in_dim(lrow, s, block, axis=1)
+            diag = jnp.where(live[:, None] & live[None, :], diag,
+                             jnp.eye(block, dtype=diag.dtype))
+            return jax.lax.dynamic_update_slice_in_dim(
+                xt, solve_triangular(diag.T, rhs, lower=False, trans="T"), s, axis=0)
+        return body
 
-    k21t = k21.T
-    x = jax.lax.fori_loop(0, (start + block - 1) // block, body,
-                          jnp.zeros((width, b), rows.dtype)).T
+    blocks = (start + block - 1) // block
+    xt = jnp.zeros((width, b), rows.dtype)
+    lo = 0
+    for w in tiers:  # blocks j with j * block in [previous tier, w): columns < w suffice
+        xt = jax.lax.fori_loop(jnp.minimum(lo // block, blocks), jnp.minimum(w // block, blocks),
+                               body_at(w), xt)
+        lo = w
+    x = xt.T
     k22 = jax.lax.dynamic_slice_in_dim(rows, start, b, axis=1)
     s22 = (k22 + jnp.square(sigma).astype(rows.dtype) * jnp.eye(b, dtype=rows.dtype)
            - jnp.matmul(x, x.T, precision=precision))
@@ -332,6 +344,18 @@ def extend_factor_rows(factor, rows, start, sigma, width: int, block: int,
     out = jax.lax.dynamic_update_slice_in_dim(jnp.pad(x, ((0, 0), (0, n - width))), l22, start,
                                               axis=1)
     return out, jnp.all(jnp.isfinite(l22))
+
+
+#: static widths per leading block that :func:`grow_factor`'s substitution steps through
+FACTOR_TIERS = 8
+
+
+def factor_tiers(width: int, block: int, count: int = FACTOR_TIERS) -> tuple[int, ...]:
+    """``count`` (or fewer) increasing multiples of ``block`` ending at ``width``, about evenly
+    apart: the matmul of a substitution block then spans at most ``width / count`` columns more
+    than it needs (:func:`extend_factor_rows`)."""
+    units = width // block
+    return tuple(sorted({block * max(1, -(-units * i // count)) for i in range(1, count + 1)}))
 
 
 def solve_with_factor(factor, y, count, block: int, precision=HIGHEST) -> jax.Array:
@@ -421,7 +445,8 @@ def grow_factor(factor, store: SampleStore, start, num_new: int, state_kernel: C
     offset = jnp.where(appended, start, 0)
     rows = new_kernel_rows(store, offset, num_new, state_kernel, action_table)
     new, ok = on_leading_block(
-        lambda k: extend_factor_rows(factor, rows, offset, sigma, k, block, precision),
+        lambda k: extend_factor_rows(factor, rows, offset, sigma, k, block, precision,
+                                     factor_tiers(k, block)),
         start, sizes)
     before = jax.lax.dynamic_slice_in_dim(factor, offset, num_new, axis=0)
     factor = jax.lax.dynamic_update_slice_in_dim(factor, jnp.where(appended, new, before),
