@@ -440,7 +440,13 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
     if seed_keys is None and k > 1 and getattr(learner, "seed_batching", "") == "sequential":
         return _train_seed_by_seed(cfg, out_dir, label, quiet, resume, force, stop, last_saved,
                                    checkpoint_every)
-    state = stack_states([learner.init()] * k)
+    if getattr(learner, "seed_batching", "") == "sequential":
+        # built inside one program, so the N x N factor is allocated once, with its seed axis
+        # (stacking a state made outside allocates it twice: measured 17.5 GB resident for a
+        # 9.7 GB iteration, which the host's 23 GB could not hold beside another job)
+        state = jax.jit(lambda: stack_states([learner.init()] * k))()
+    else:
+        state = stack_states([learner.init()] * k)
     if seed_keys is None:
         seed_keys = jax.random.split(jax.random.PRNGKey(cfg.run.seed), k)
     config_dict = cfg.to_dict()
