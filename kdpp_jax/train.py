@@ -439,7 +439,7 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
     k = cfg.run.seeds
     if seed_keys is None and k > 1 and getattr(learner, "seed_batching", "") == "sequential":
         return _train_seed_by_seed(cfg, out_dir, label, quiet, resume, force, stop, last_saved,
-                                   checkpoint_every)
+                                   checkpoint_every, learner.config.store_capacity)
     if getattr(learner, "seed_batching", "") == "sequential":
         # built inside one program, so the N x N factor is allocated once, with its seed axis
         # (stacking a state made outside allocates it twice: measured 17.5 GB resident for a
@@ -613,7 +613,7 @@ PER_SEED_KEYS = ("iterations_to_success", "final_reward", "test_return", "test_r
 
 
 def _train_seed_by_seed(cfg, out_dir, label, quiet, resume, force, stop, last_saved,
-                        checkpoint_every) -> dict:
+                        checkpoint_every, capacity: int) -> dict:
     """The seeds of a learner whose ``seed_batching`` is ``"sequential"`` (DPP with
     ``algo.incremental_factor``: an N x N factor in each seed's state), one after another, each a
     one-seed run in ``out_dir/seed-XX`` with the key it has in the batched run
@@ -632,6 +632,11 @@ def _train_seed_by_seed(cfg, out_dir, label, quiet, resume, force, stop, last_sa
     from kdpp_jax.checkpoint import list_checkpoints
 
     k = cfg.run.seeds
+    if checkpoint_every > 0 and not quiet:
+        size = capacity * capacity * (8 if cfg.run.x64 else 4)
+        print(f"{label or out_dir.name}: note: each checkpoint holds the seed's N x N factor "
+              f"({size / 1e9:.2g} GB); --checkpoint-every 0 saves one only on a signal",
+              file=sys.stderr)
     keys = jax.random.split(jax.random.PRNGKey(cfg.run.seed), k)
     one = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, seeds=1))
     one_dict = json.loads(json.dumps(one.to_dict()))

@@ -21,7 +21,8 @@ Parts (all side by side on the same device, whose name heads the output):
 * ``dpp`` (not in the default set): one DPP iteration (10-DOF arm, 20 x 50 samples, float64)
   with T - 1 batches already stored, refactoring the dual system against keeping its Cholesky
   factor and extending it (``algo.incremental_factor``), side by side, with the weights'
-  relative difference and XLA's memory analysis of each.
+  relative difference and XLA's memory analysis of each (the state donated, as ``kdpp-train``
+  runs it).
 * ``envs``: environment throughput (``scripts/bench_envs.py``).
 * ``e2e``: ``kdpp-train`` wall time per iteration and to success, one seed and 10 seeds.
 * ``seeds`` (not in the default set): 10 seeds in one program against one seed, every seed running
@@ -640,7 +641,7 @@ def bench_klspi(quick: bool, names=None) -> list[dict]:
 #: iterations T of the 10-DOF arm's DPP (store capacity T x 1000 rounded up to 2048-sample chunks);
 #: the benchmarked iteration is the last, with (T - 1) x 1000 samples stored before it
 DPP_ITERATIONS = (8, 16)
-QUICK_DPP_ITERATIONS = (3,)
+QUICK_DPP_ITERATIONS = (2,)
 
 
 def dpp_store_before_last(learner, iterations: int, seed: int = 0):
@@ -697,7 +698,10 @@ def bench_dpp(quick: bool) -> list[dict]:
                 state = factor_of_store(learner, state)
             start = int(state.samples.count)
             step = jax.jit(learner.iteration).lower(state, jax.random.PRNGKey(1)).compile()
-            need = compiled_bytes(step)
+            # memory as kdpp-train compiles it, the state donated (the kept factor then counts
+            # once); the timed program keeps its input, so that it can be called again
+            need = compiled_bytes(jax.jit(learner.iteration, donate_argnums=0).lower(
+                state, jax.random.PRNGKey(1)).compile())
             t, first = timeit(lambda s, f=step: f(s, jax.random.PRNGKey(1)), state,
                               repeats=2 if quick else 3, budget_s=120.0)
             new, m = step(state, jax.random.PRNGKey(1))
