@@ -713,9 +713,11 @@ def test_baseline_states_checkpoint_round_trip(tmp_path, x64):
     from kdpp_jax.checkpoint import load_latest_checkpoint, save_checkpoint
     from kdpp_jax.train import stack_states
 
-    for name in ("dpp", "klspi"):
-        learner = make_baseline(name, PlanarArm(2), LearnerConfig(**TINY_KDPP), ALGO,
+    kept = AlgoConfig(policy_iterations=2, incremental_factor=True)
+    for name, algo in (("dpp", ALGO), ("klspi", ALGO), ("dpp", kept)):
+        learner = make_baseline(name, PlanarArm(2), LearnerConfig(**TINY_KDPP), algo,
                                 dtype=jnp.float64)
+        name += "-kept" if algo.incremental_factor else ""
         template = stack_states([learner.init()] * 2)
         state = jax.tree_util.tree_map(lambda x: x + 3, template)
         save_checkpoint(tmp_path / name, state, 1, [None, 1], {}, {"algo": name})

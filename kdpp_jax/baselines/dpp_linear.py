@@ -363,7 +363,7 @@ def solve_with_factor(factor, y, count, block: int, precision=HIGHEST) -> jax.Ar
     :func:`grow_factor`, 0 past them (whatever L holds there), by blocked forward and back
     substitution over the ``ceil(count / block)`` filled row blocks: ``block x N`` row slices of
     L and matrix-vector products. Why not ``cho_solve``: XLA's triangular solve wants L
-    column-major and copies the whole factor to get it (measured: 3.13 N^2 of temporaries)."""
+    column-major and copies the whole factor to get it (3.13 N^2 of temporaries at N = 4096)."""
     n = factor.shape[0]
     count = jnp.asarray(count, jnp.int32)
     num_blocks = (count + block - 1) // block
