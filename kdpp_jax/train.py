@@ -440,13 +440,19 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
     if seed_keys is None and k > 1 and getattr(learner, "seed_batching", "") == "sequential":
         return _train_seed_by_seed(cfg, out_dir, label, quiet, resume, force, stop, last_saved,
                                    checkpoint_every, learner.config.store_capacity)
-    if getattr(learner, "seed_batching", "") == "sequential":
-        # built inside one program, so the N x N factor is allocated once, with its seed axis
-        # (stacking a state made outside allocates it twice: measured 17.5 GB resident for a
-        # 9.7 GB iteration, which the host's 23 GB could not hold beside another job)
-        state = jax.jit(lambda: stack_states([learner.init()] * k))()
-    else:
-        state = stack_states([learner.init()] * k)
+    sequential = getattr(learner, "seed_batching", "") == "sequential"
+
+    def fresh_state():
+        if sequential:
+            # built inside one program, so the N x N factor is allocated once, with its seed
+            # axis (stacking a state made outside allocates it twice: measured 17.5 GB resident
+            # for a 9.7 GB iteration, which the host's 23 GB could not hold beside another job)
+            return jax.jit(lambda: stack_states([learner.init()] * k))()
+        return stack_states([learner.init()] * k)
+
+    # a resumed N x N factor is read into shapes only (a built template beside the checkpoint's
+    # arrays and their device copy held three factors: killed for memory at 20.4 GB resident)
+    state = jax.eval_shape(fresh_state) if sequential and resume else fresh_state()
     if seed_keys is None:
         seed_keys = jax.random.split(jax.random.PRNGKey(cfg.run.seed), k)
     config_dict = cfg.to_dict()
@@ -461,6 +467,8 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
     warned = []
     faults = []
     ck = load_latest_checkpoint(out_dir, state, config_dict, force) if resume else None
+    if ck is None and sequential and resume:
+        state = fresh_state()
     if ck is not None:
         state, start, success_at = ck.state, ck.iteration, ck.success_at
         e = ck.extra

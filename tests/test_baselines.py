@@ -807,6 +807,17 @@ def test_kdpp_train_runs_kept_factor_seeds_one_after_another(tmp_path, capsys, r
     (out / "seed-01" / "summary.json").write_text(json.dumps(dict(bogus, final_reward=[1.0])))
     assert main(args + ["--out", str(out), "--set", "algo.incremental_factor=true"]) == 0
     assert json.loads((out / "summary.json").read_text())["final_reward"] == sum1["final_reward"]
+    # one seed runs in place, its checkpoint (with the factor) resumed into shapes only
+    one = tmp_path / "one"
+    one_args = [str(cfg), "--quiet", "--seeds", "1", "--set", "algo.name=dpp",
+                "--set", "algo.incremental_factor=true", "--set", "kdpp.max_iterations=3"]
+    assert main(one_args + ["--out", str(one), "--checkpoint-every", "1"]) == 0
+    whole = json.loads((one / "summary.json").read_text())
+    (one / "ckpt-00003.npz").unlink()  # as a run stopped after iteration 2 leaves it
+    assert main(one_args + ["--resume", str(one)]) == 0
+    resumed = json.loads((one / "summary.json").read_text())
+    for key in ("final_reward", "test_return", "iterations_run", "dictionary_size"):
+        assert resumed[key] == whole[key], key
 
 
 def test_kdpp_train_reports_intractable_and_bad_names(tmp_path, capsys, restore_x64):
