@@ -437,10 +437,10 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
     except Intractable as e:
         return _report_intractable(cfg, out_dir, label or out_dir.name, e, resume)
     k = cfg.run.seeds
-    if seed_keys is None and k > 1 and getattr(learner, "seed_batching", "") == "sequential":
+    sequential = getattr(learner, "seed_batching", "") == "sequential"
+    if sequential and seed_keys is None and k > 1:
         return _train_seed_by_seed(cfg, out_dir, label, quiet, resume, force, stop, last_saved,
                                    checkpoint_every, learner.config.store_capacity)
-    sequential = getattr(learner, "seed_batching", "") == "sequential"
 
     def fresh_state():
         if sequential:

@@ -178,9 +178,8 @@ def has_checkpoint(run_dir: Path) -> bool:
     seeds run one after another (``seed-XX/``: completed, or with a checkpoint)."""
     from kdpp_jax.checkpoint import list_checkpoints
 
-    subs = sorted(run_dir.glob("seed-*"))
     return bool(list_checkpoints(run_dir)) or any(
-        (d / "summary.json").is_file() or list_checkpoints(d) for d in subs)
+        (d / "summary.json").is_file() or list_checkpoints(d) for d in run_dir.glob("seed-*"))
 
 
 def run_subprocess(argv, out, err, timeout, grace):

@@ -24,7 +24,6 @@ from kdpp_jax.baselines.dpp_linear import (
     dual_kernel_matvec,
     extend_factor_rows,
     factor_product,
-    factor_tiers,
     fit_on_leading_block,
     ridge_dual_solve,
     solve_with_factor,
@@ -305,7 +304,7 @@ def test_kept_factor_grows_and_solves_as_a_float64_cholesky(x64, rng):
         rows = np.where(np.arange(n)[None, :] < start + b, gram[start:start + b], 0.0)
         want = np.linalg.cholesky(system[:start + b, :start + b])[start:]
         for width in range(-(-max(start, 1) // block) * block, n + 1, block):
-            for tiers in (None, factor_tiers(width, block, 3)):
+            for tiers in (None, leading_block_sizes(width, block, 3)):
                 new, ok = jax.jit(extend_factor_rows, static_argnums=(4, 5, 6, 7))(
                     factor, jnp.asarray(rows), start, sigma, width, block, HIGHEST, tiers)
                 assert bool(ok)

@@ -275,6 +275,19 @@ def new_kernel_rows(store: SampleStore, start, num_rows: int, state_kernel: Call
     return jnp.where(store.mask[None, :], rows, 0.0)
 
 
+def live_factor_rows(factor, s, block: int, count, width: int | None = None):
+    """Rows ``s .. s + block`` of the kept factor (its first ``width`` columns, default all),
+    zero on the rows at and past ``count`` (whatever they hold is never read), and their
+    ``block x block`` diagonal block with the identity on those rows. Returns ``(rows, diag)``."""
+    width = factor.shape[1] if width is None else width
+    live = s + jnp.arange(block) < count
+    rows = jax.lax.dynamic_slice(factor, (s, jnp.int32(0)), (block, width))
+    rows = jnp.where(live[:, None], rows, 0.0)
+    diag = jax.lax.dynamic_slice_in_dim(rows, s, block, axis=1)
+    diag = jnp.where(live[:, None] & live[None, :], diag, jnp.eye(block, dtype=diag.dtype))
+    return rows, diag
+
+
 def extend_factor_rows(factor, rows, start, sigma, width: int, block: int,
                        precision=HIGHEST, tiers: tuple[int, ...] | None = None
                        ) -> tuple[jax.Array, jax.Array]:
@@ -317,14 +330,9 @@ def extend_factor_rows(factor, rows, start, sigma, width: int, block: int,
     def body_at(w):
         def body(j, xt):  # X^T, (width, B); its rows >= s are still 0
             s = (j * block).astype(jnp.int32)
-            live = s + jnp.arange(block) < start  # rows of L11 (past start: anything, unread)
-            lrow = jax.lax.dynamic_slice(factor, (s, jnp.int32(0)), (block, w))
-            lrow = jnp.where(live[:, None], lrow, 0.0)
+            lrow, diag = live_factor_rows(factor, s, block, start, w)  # rows of L11
             rhs = (jax.lax.dynamic_slice_in_dim(k21t, s, block, axis=0)
                    - jnp.matmul(lrow, xt[:w], precision=precision))  # (block, B)
-            diag = jax.lax.dynamic_slice_in_dim(lrow, s, block, axis=1)
-            diag = jnp.where(live[:, None] & live[None, :], diag,
-                             jnp.eye(block, dtype=diag.dtype))
             return jax.lax.dynamic_update_slice_in_dim(
                 xt, solve_triangular(diag.T, rhs, lower=False, trans="T"), s, axis=0)
         return body
@@ -346,16 +354,9 @@ def extend_factor_rows(factor, rows, start, sigma, width: int, block: int,
     return out, jnp.all(jnp.isfinite(l22))
 
 
-#: static widths per leading block that :func:`grow_factor`'s substitution steps through
+#: static column tiers per leading block that :func:`grow_factor`'s substitution steps through
+#: (:func:`kdpp_jax.blocks.leading_block_sizes` of the block)
 FACTOR_TIERS = 8
-
-
-def factor_tiers(width: int, block: int, count: int = FACTOR_TIERS) -> tuple[int, ...]:
-    """``count`` (or fewer) increasing multiples of ``block`` ending at ``width``, about evenly
-    apart: the matmul of a substitution block then spans at most ``width / count`` columns more
-    than it needs (:func:`extend_factor_rows`)."""
-    units = width // block
-    return tuple(sorted({block * max(1, -(-units * i // count)) for i in range(1, count + 1)}))
 
 
 def solve_with_factor(factor, y, count, block: int, precision=HIGHEST) -> jax.Array:
@@ -367,20 +368,12 @@ def solve_with_factor(factor, y, count, block: int, precision=HIGHEST) -> jax.Ar
     n = factor.shape[0]
     count = jnp.asarray(count, jnp.int32)
     num_blocks = (count + block - 1) // block
-    zero = jnp.int32(0)
     inside = jnp.arange(n) < count
     y = jnp.where(inside, y, 0.0)
 
-    def row_block(s):  # rows s..s+block of L and its diagonal block, the identity past count
-        rows = jax.lax.dynamic_slice(factor, (s, zero), (block, n))
-        diag = jax.lax.dynamic_slice_in_dim(rows, s, block, axis=1)
-        live = (s + jnp.arange(block)) < count
-        diag = jnp.where(live[:, None] & live[None, :], diag, jnp.eye(block, dtype=diag.dtype))
-        return jnp.where(live[:, None], rows, 0.0), diag
-
     def forward(j, z):  # z_j = L_jj^-1 (y_j - L_j,<j z_<j); z is 0 from row j * block on
         s = (j * block).astype(jnp.int32)
-        rows, diag = row_block(s)
+        rows, diag = live_factor_rows(factor, s, block, count)
         r = jax.lax.dynamic_slice_in_dim(y, s, block) - jnp.matmul(rows, z, precision=precision)
         return jax.lax.dynamic_update_slice_in_dim(
             z, solve_triangular(diag.T, r, lower=False, trans="T"), s, axis=0)
@@ -388,7 +381,7 @@ def solve_with_factor(factor, y, count, block: int, precision=HIGHEST) -> jax.Ar
     def backward(i, carry):  # x_j = L_jj^-T r_j, then r_<j -= L_j,<j^T x_j (row slices only)
         x, r = carry
         s = ((num_blocks - 1 - i) * block).astype(jnp.int32)
-        rows, diag = row_block(s)
+        rows, diag = live_factor_rows(factor, s, block, count)
         xj = solve_triangular(diag.T, jax.lax.dynamic_slice_in_dim(r, s, block), lower=False)
         r = r - jnp.where(jnp.arange(n) < s, jnp.matmul(xj, rows, precision=precision), 0.0)
         return jax.lax.dynamic_update_slice_in_dim(x, xj, s, axis=0), r
@@ -406,14 +399,11 @@ def factor_product(factor, v, count, block: int, precision=HIGHEST) -> jax.Array
     n = factor.shape[0]
     count = jnp.asarray(count, jnp.int32)
     num_blocks = (count + block - 1) // block
-    zero = jnp.int32(0)
     inside = jnp.arange(n) < count
 
-    def rows_at(j):
+    def rows_at(j):  # a live row is 0 past its diagonal, so past the count too
         s = (j * block).astype(jnp.int32)
-        live = (s + jnp.arange(block)) < count
-        rows = jax.lax.dynamic_slice(factor, (s, zero), (block, n))
-        return s, jnp.where(live[:, None] & inside[None, :], rows, 0.0)
+        return s, live_factor_rows(factor, s, block, count)[0]
 
     def transposed(j, u):  # u = L^T v, one row block's share at a time
         s, rows = rows_at(j)
@@ -446,7 +436,7 @@ def grow_factor(factor, store: SampleStore, start, num_new: int, state_kernel: C
     rows = new_kernel_rows(store, offset, num_new, state_kernel, action_table)
     new, ok = on_leading_block(
         lambda k: extend_factor_rows(factor, rows, offset, sigma, k, block, precision,
-                                     factor_tiers(k, block)),
+                                     leading_block_sizes(k, block, FACTOR_TIERS)),
         start, sizes)
     before = jax.lax.dynamic_slice_in_dim(factor, offset, num_new, axis=0)
     factor = jax.lax.dynamic_update_slice_in_dim(factor, jnp.where(appended, new, before),
@@ -692,22 +682,18 @@ class DppLinearLearner(DualGridLearner):
         c, h, prec = self.config, state.hyper, self.precision
         tr, flat, samples, dropped = self._explore(state, key)
         kernel = self.state_kernel(samples)
-        n, start = c.store_capacity, state.samples.count
+        start = state.samples.count
         factor, grown = grow_factor(
             state.factor, samples, start, flat.obs.shape[0], kernel, self.action_table, h.sigma,
             self.block_sizes, c.chunk_size, prec)
 
-        def on_block(fn):  # fn(store_k, k) -> (k,) vector, padded to the capacity
-            def run_at(k):
-                out, aux = fn(leading_samples(samples, k), k)
-                return jnp.pad(out, (0, n - k)), aux
-            return on_leading_block(run_at, samples.count, self.block_sizes)
+        def targets(store, weights):  # on the leading block ``store``, as the refactoring fit
+            return dpp_targets(store, weights, self.state_kernel(store), self.action_table,
+                               h.gamma, h.eta, c.chunk_size, prec)
 
         def sweep(_, carry):
             weights, finite, _, _ = carry
-            y, finite_i = on_block(lambda st, k: dpp_targets(
-                st, weights[:k], self.state_kernel(st), self.action_table, h.gamma, h.eta,
-                c.chunk_size, prec))
+            y, finite_i = fit_on_leading_block(targets, samples, weights, self.block_sizes)
             new_weights = solve_with_factor(factor, y, samples.count, c.chunk_size, prec)
             # K c = L L^T c - sigma^2 c: no kernel pass for the diagnostic
             fitted = (factor_product(factor, new_weights, samples.count, c.chunk_size, prec)
