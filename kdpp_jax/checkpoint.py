@@ -50,7 +50,9 @@ def _digest(leaves, meta_without_digest: dict) -> str:
     for leaf in leaves:
         a = np.ascontiguousarray(leaf)
         h.update(f"{a.dtype.str}{a.shape};".encode())
-        h.update(a.tobytes())
+        # the array's own buffer, not a.tobytes(): the same bytes without a copy (a 7.5 GB DPP
+        # factor's copy took a resumed arm10 run from 18.3 to 23.5 GB resident)
+        h.update(a.reshape(-1).view(np.uint8))
     h.update(json.dumps(meta_without_digest, sort_keys=True).encode())
     return h.hexdigest()
 

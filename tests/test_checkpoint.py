@@ -301,3 +301,36 @@ def test_checkpoint_every_zero_saves_only_the_end(tmp_path):
     assert names == [f"ckpt-{done:05d}.npz"]
     code, text = run([cfg, "--out", out, "--checkpoint-every", -1], out, "bad.log")
     assert code == 2 and "--checkpoint-every must be >= 0" in text
+
+
+def test_digest_hashes_the_array_bytes_without_copying_them():
+    import hashlib
+    import tracemalloc
+
+    from kdpp_jax.checkpoint import _digest
+
+    def by_copies(leaves, meta):  # the digest as first written: every leaf's bytes copied out
+        h = hashlib.sha256()
+        for leaf in leaves:
+            a = np.ascontiguousarray(leaf)
+            h.update(f"{a.dtype.str}{a.shape};".encode())
+            h.update(a.tobytes())
+        h.update(json.dumps(meta, sort_keys=True).encode())
+        return h.hexdigest()
+
+    rng = np.random.default_rng(0)
+    leaves = [rng.normal(size=(7, 5)), np.asfortranarray(rng.normal(size=(4, 6))),
+              rng.normal(size=(6, 8))[::2, 1::3], np.array(3, np.int32), np.zeros((0, 3)),
+              rng.random(9) > 0.5, rng.integers(0, 9, (2, 3, 4)).astype(np.uint32)]
+    meta = {"iteration": 3, "extra": {"a": [1, 2]}}
+    assert _digest(leaves, meta) == by_copies(leaves, meta)  # checkpoints written before load
+    assert _digest(leaves, meta) != by_copies(leaves[:-1] + [leaves[-1] + 1], meta)
+
+    big = [np.ones((1024, 4096))]  # 32 MiB
+    tracemalloc.start()
+    try:
+        _digest(big, meta)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < 1 << 20, peak
