@@ -273,9 +273,12 @@ def _mean(values):
     return float(np.mean(v)) if v else None
 
 
-def iteration_wall_times(run_dir: Path) -> list[float]:
-    """Wall time of each iteration from metrics.jsonl (one value per iteration, shared by seeds)."""
-    walls = {}
+def iteration_wall_times(run_dir: Path, seeds_in_turn: bool = False) -> list[float]:
+    """Wall time of each iteration from metrics.jsonl: one value per iteration, shared by the
+    seeds of a batched run; summed over the seeds that ran it where they ran one after another
+    (``seeds_in_turn``, each row then its own seed's time), so both read as the time of one
+    iteration of every seed."""
+    walls, seen = {}, set()
     try:
         lines = (run_dir / "metrics.jsonl").read_text().splitlines()
     except OSError:
@@ -287,7 +290,12 @@ def iteration_wall_times(run_dir: Path) -> list[float]:
             continue
         if isinstance(row, dict) and isinstance(row.get("iteration"), int) \
                 and row.get("wall_s") is not None:
-            walls.setdefault(row["iteration"], float(row["wall_s"]))
+            t = row["iteration"]
+            if not seeds_in_turn:
+                walls.setdefault(t, float(row["wall_s"]))
+            elif (t, row.get("seed")) not in seen:
+                seen.add((t, row.get("seed")))
+                walls[t] = walls.get(t, 0.0) + float(row["wall_s"])
     return [walls[t] for t in sorted(walls)]
 
 
@@ -296,7 +304,7 @@ def summary_numbers(summary: dict, run_dir: Path) -> dict:
     its = [s for s in summary.get("iterations_to_success") or [] if s is not None]
     dicts = _finite(summary.get("dictionary_size"))
     rewards = _finite(summary.get("final_reward"))
-    walls = iteration_wall_times(run_dir)
+    walls = iteration_wall_times(run_dir, seeds_in_turn="seeds_run" in summary)
     features = summary.get("feature_count")
     if isinstance(features, list):
         features = _mean(features)

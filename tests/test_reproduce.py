@@ -321,3 +321,21 @@ def test_a_run_of_seed_sub_runs_counts_as_resumable(tmp_path):
     (run_dir / "seed-00" / "summary.json").unlink()
     (run_dir / "seed-00" / "ckpt-00003.npz").write_bytes(b"")
     assert module.has_checkpoint(run_dir)
+
+
+def test_time_per_iteration_of_seeds_run_in_turn_sums_the_seeds(tmp_path):
+    """A batched run's rows share each iteration's time; a run of one-seed sub-runs has each
+    seed's own, and its iteration of every seed is their sum (seeds that stopped add nothing)."""
+    module = _reproduce_module()
+    # (seed, iteration, wall_s): seed 0 ran iterations 0-2, seed 1 succeeded after 0-1; a
+    # repeated row (a resumed sub-run's) counts once
+    rows = [(0, 0, 2.0), (0, 1, 3.0), (0, 1, 3.0), (0, 2, 11.0), (1, 0, 5.0), (1, 1, 7.0)]
+    lines = [json.dumps({"seed": s, "iteration": t, "wall_s": w}) for s, t, w in rows]
+    (tmp_path / "metrics.jsonl").write_text("\n".join(lines + ["{broken"]) + "\n")
+    assert module.iteration_wall_times(tmp_path) == [2.0, 3.0, 11.0]
+    assert module.iteration_wall_times(tmp_path, seeds_in_turn=True) == [7.0, 10.0, 11.0]
+    summary = {"seeds": 2, "iterations_to_success": [2, None], "final_reward": [-0.5, -9.0],
+               "wall_s": 28.0, "wall_s_per_iteration": 28.0 / 3}
+    assert module.summary_numbers(summary, tmp_path)["s_per_iteration_median"] == 3.0
+    summary["seeds_run"] = "one after another"
+    assert module.summary_numbers(summary, tmp_path)["s_per_iteration_median"] == 10.0
