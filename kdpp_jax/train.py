@@ -227,6 +227,36 @@ def compiled_bytes(compiled) -> int | None:
                - m.alias_size_in_bytes)
 
 
+def iteration_step(learner, seeds: int):
+    """The jitted ``(state, keys, active) -> (state, metrics)`` of :func:`run_batched` for a batch
+    of ``seeds``, the state donated. A seed that is not ``active`` (it succeeded) keeps its state.
+
+    One seed runs only while it has not succeeded, so its mask is always true and the step is
+    its iteration alone: through the ``lax.cond`` XLA keeps a copy of the state beside the
+    iteration (a DPP iteration with its kept N x N factor, N = 16384, float64, CPU: 2.53 N^2
+    with the cond, 1.53 N^2 without; one-seed sub-runs are how such a learner runs its seeds)."""
+    import jax
+    import jax.numpy as jnp
+
+    # jitted, so that the metrics' shapes below come from the trace the branch uses
+    iterate = jax.jit(learner.iteration)
+
+    def masked_iteration(state, key, active):
+        # a frozen seed skips its iteration where seeds run one after another (the mapped
+        # batching: a real branch); vmapped, both branches run and the result is selected
+        def hold(s, k):
+            _, shapes = iterate.eval_shape(s, k)
+            return s, jax.tree_util.tree_map(lambda m: jnp.zeros(m.shape, m.dtype), shapes)
+
+        return jax.lax.cond(active, iterate, hold, state, key)
+
+    def unmasked_iteration(state, key, active):
+        return iterate(state, key)
+
+    return seed_batched(learner, masked_iteration if seeds > 1 else unmasked_iteration,
+                        donate=True)
+
+
 def run_batched(learner, state, seed_keys, max_iterations: int, on_iteration=None,
                 start_iteration: int = 0, success_at=None, after_iteration=None,
                 memory_limit: int | None = None):
@@ -252,22 +282,10 @@ def run_batched(learner, state, seed_keys, max_iterations: int, on_iteration=Non
     import jax
     import jax.numpy as jnp
 
-    # jitted, so that the metrics' shapes below come from the trace the branch uses
-    iterate = jax.jit(learner.iteration)
-
-    def masked_iteration(state, key, active):
-        # a frozen seed skips its iteration where seeds run one after another (the mapped
-        # batching: a real branch); vmapped, both branches run and the result is selected
-        def hold(s, k):
-            _, shapes = iterate.eval_shape(s, k)
-            return s, jax.tree_util.tree_map(lambda m: jnp.zeros(m.shape, m.dtype), shapes)
-
-        return jax.lax.cond(active, iterate, hold, state, key)
-
-    step = seed_batched(learner, masked_iteration, donate=True)
+    b = seed_keys.shape[0]
+    step = iteration_step(learner, b)
     if hasattr(learner, "place"):  # a sharded learner's state starts where it will stay
         state = learner.place(state)
-    b = seed_keys.shape[0]
     success_at = [None] * b if success_at is None else list(success_at)
     if memory_limit is not None and start_iteration < max_iterations:
         keys = jax.vmap(lambda kk: jax.random.fold_in(kk, start_iteration))(seed_keys)

@@ -690,6 +690,24 @@ def test_dpp_with_the_kept_factor_equals_refactoring(x64):
             np.testing.assert_allclose(m1[key], m0[key], rtol=1e-7)
 
 
+def test_one_seed_step_is_the_iteration_alone(x64):
+    """kdpp-train's step for one seed (how a learner with a kept factor runs each seed) compiles
+    to the iteration's memory: no copy of the state for a frozen-seed branch it never takes."""
+    from kdpp_jax.train import compiled_bytes, iteration_step, seed_batched
+
+    cfg = LearnerConfig(**dict(TINY_KDPP, max_iterations=4, chunk_size=16))
+    learner = DppLinearLearner(PlanarArm(2), cfg, AlgoConfig(incremental_factor=True),
+                               dtype=jnp.float64)
+    state = jax.tree_util.tree_map(lambda x: x[None], learner.init())
+    args = (state, train_keys(1, 0), jnp.ones((1,), bool))
+    plain = seed_batched(learner, lambda s, k, a: learner.iteration(s, k), donate=True)
+    want = plain.lower(*args).compile().memory_analysis().temp_size_in_bytes
+    step = iteration_step(learner, 1).lower(*args).compile()
+    assert step.memory_analysis().temp_size_in_bytes == want
+    n = cfg.store_capacity
+    assert compiled_bytes(step) < want + 2 * n * n * 8  # the state in, aliased out
+
+
 @pytest.mark.parametrize("incremental", [False, True])
 def test_dpp_fault_keeps_the_whole_previous_state(x64, incremental):
     """A NaN reward poisons the DPP targets: the iteration is flagged and nothing is stored
