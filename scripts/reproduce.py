@@ -645,8 +645,16 @@ def previous_why(text: str) -> dict:
             arm = m.group(1)
             continue
         cells = [c.strip() for c in re.split(r"(?<!\\)\|", line.strip())[1:-1]]
-        if arm and len(cells) == len(TABLE_HEADER) and cells[0] in labels and cells[-1]:
-            found[(arm, labels[cells[0]])] = cells[-1].replace("\\|", "|")
+        if not (arm and cells and cells[0] in labels):
+            continue
+        n = len(TABLE_HEADER)
+        if len(cells) != n:  # a hand edit that added or lost a "|": keep what follows the paper
+            print(f"reproduce.py: warning: the {arm} {cells[0]} row of results.md has "
+                  f"{len(cells)} cells, not {n}; its note is read from the cells after the "
+                  "paper's", file=sys.stderr)
+        note = " ".join(c for c in cells[n - 1:] if c)
+        if note:
+            found[(arm, labels[cells[0]])] = note.replace("\\|", "|")
     return found
 
 

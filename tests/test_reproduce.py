@@ -339,3 +339,18 @@ def test_time_per_iteration_of_seeds_run_in_turn_sums_the_seeds(tmp_path):
     assert module.summary_numbers(summary, tmp_path)["s_per_iteration_median"] == 3.0
     summary["seeds_run"] = "one after another"
     assert module.summary_numbers(summary, tmp_path)["s_per_iteration_median"] == 10.0
+
+
+def test_a_note_survives_a_row_with_a_stray_cell(capsys):
+    """A hand edit that left an empty cell before the note ("... ||") keeps the note, with a
+    warning; a well-formed row reads as before, and a row without a note gives none."""
+    module = _reproduce_module()
+    dashes = ["-"] * 6
+    rows = ["| DPP | " + " | ".join(dashes + ["paper", "", "a note"]) + " |",
+            "| LSPI | " + " | ".join(dashes + ["paper", "another \\| note"]) + " |",
+            "| KDPP | " + " | ".join(dashes + ["paper", ""]) + " |"]
+    text = "\n".join([module.BEGIN, "### 40 DOF (`arm40`)", "", *rows, module.END])
+    assert module.previous_why(text) == {("arm40", "dpp"): "a note",
+                                         ("arm40", "lspi"): "another | note"}
+    err = capsys.readouterr().err
+    assert "arm40 DPP row" in err and "10 cells, not 9" in err and "LSPI" not in err
