@@ -192,6 +192,12 @@ def _first_difference(a, b, prefix="", defaults=None):
     return None if a == b else (prefix or "<config>")
 
 
+def config_difference(saved: dict, config_dict: dict) -> str | None:
+    """The dotted key of the first difference between the config a run was written with and
+    ``config_dict``, or None: a key added to the code since, left at its default, is none."""
+    return _first_difference(_normalize(saved), _normalize(config_dict), defaults=code_defaults())
+
+
 def _lookup(config: dict, dotted: str):
     node = config
     for part in dotted.split("."):

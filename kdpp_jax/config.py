@@ -224,6 +224,14 @@ def _check_range(cfg: Config) -> None:
         # their soft-max is on Q, whose scale does not grow with t as Psi's does
         raise ConfigError(f"kdpp.explore_schedule = {k.explore_schedule!r} applies to the DPP "
                           f"learners (KDPP, DPP) only (algo.name = {a.name!r})")
+    if a.incremental_factor and a.name != "dpp":
+        raise ConfigError(f"algo.incremental_factor applies to DPP only (algo.name = "
+                          f"{a.name!r}): LSPI's system changes with its greedy policy")
+    if a.incremental_factor and not r.x64:
+        # no jittered retries on that path: a failed extension faults the iteration, and a
+        # float32 factor of K + sigma^2 I at sigma = 0.01 has no digits to spare
+        raise ConfigError("algo.incremental_factor needs run.x64 = true (the kept factor is "
+                          "extended without jittered retries)")
     if r.precision in FLOAT32_ALGORITHMS and r.x64:
         raise ConfigError(f"run.precision = {r.precision!r} is a float32 algorithm; set "
                           f"run.x64 = false to use it (float64 runs use 'highest')")

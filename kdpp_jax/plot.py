@@ -2,7 +2,10 @@
 
 One figure with four panels: greedy test return, final-state reward, dictionary size and wall time
 per iteration, each as the mean over seeds with a min-max band. A seed that met the stopping
-criterion is frozen, so its last logged value is carried forward. Several run directories share the
+criterion is frozen, so its last logged value is carried forward. Wall time is that of one
+iteration of every seed: shared by the seeds of a batched run, summed over the seeds of a run
+whose seeds ran one after another (its summary's ``seeds_run``), as ``scripts/reproduce.py``
+reads it. Several run directories share the
 figure (one colour each), for comparisons. Needs matplotlib (``pip install kdpp-jax[plot]``).
 """
 
@@ -36,6 +39,13 @@ def curves(run_dir: Path) -> dict:
             for t in range(1, iterations):
                 a[t] = np.where(np.isnan(a[t]), a[t - 1], a[t])
         out[key] = a
+    try:
+        in_turn = "seeds_run" in json.loads((run_dir / "summary.json").read_text())
+    except (OSError, ValueError):
+        in_turn = False
+    if in_turn:  # each row its own seed's time: the iteration of every seed is their sum
+        total = np.nansum(out["wall_s"], axis=1, keepdims=True)
+        out["wall_s"] = np.broadcast_to(total, out["wall_s"].shape).copy()
     return out
 
 

@@ -409,7 +409,9 @@ def train(cfg: Config, out_dir: Path, label: str | None = "kdpp", quiet: bool = 
     """Runs the configured experiment; returns the summary (also written to ``out_dir``).
 
     A checkpoint is saved to ``out_dir`` after every ``checkpoint_every`` iterations (1: every
-    one, the default; 0: only on a signal), and always at the last iteration. With ``resume``,
+    one, the default; 0: only on a signal), and always at the last iteration (but where the
+    seeds of a ``"sequential"`` learner run as sub-runs, which keep none once completed: see
+    :func:`_train_seed_by_seed`). With ``resume``,
     training continues from the newest good checkpoint there
     (:func:`kdpp_jax.checkpoint.load_latest_checkpoint`; a
     config mismatch raises :class:`ConfigError` unless ``force``). SIGINT (Ctrl-C) or SIGTERM (what
@@ -459,6 +461,9 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
     if sequential and seed_keys is None and k > 1:
         return _train_seed_by_seed(cfg, out_dir, label, quiet, resume, force, stop, last_saved,
                                    checkpoint_every, learner.config.store_capacity)
+    if sequential and seed_keys is None and not quiet:  # one seed: its last checkpoint is kept
+        _note_factor_checkpoints(label or out_dir.name, learner.config.store_capacity,
+                                 cfg.run.x64, "the last one is kept")
 
     def fresh_state():
         if sequential:
@@ -648,10 +653,13 @@ def _train_seed_by_seed(cfg, out_dir, label, quiet, resume, force, stop, last_sa
     their seed) and ``summary.json`` (the per-seed lists concatenated; ``wall_s`` the sum,
     ``wall_s_per_iteration`` over the most iterations any seed ran, as for the batched run).
 
-    ``resume`` skips the sub-runs whose summary says completed (their config must be this one's,
-    unless ``force``) and resumes the first unfinished one from its checkpoint. A sub-run keeps no
-    checkpoint of its last iteration (N x N per seed; ``--checkpoint-every`` ones are kept)."""
+    ``resume`` skips the sub-runs whose summary says completed (their config must be this one's
+    as a checkpoint's must, unless ``force``) and resumes the first unfinished one from its
+    checkpoint; a fresh run first removes every ``seed-XX`` directory of an older one. A completed
+    sub-run keeps no checkpoint (N x N per seed; its summary suffices): ``--checkpoint-every``
+    ones serve only while it runs."""
     import dataclasses
+    import shutil
 
     import jax
 
@@ -659,30 +667,30 @@ def _train_seed_by_seed(cfg, out_dir, label, quiet, resume, force, stop, last_sa
 
     k = cfg.run.seeds
     if checkpoint_every > 0 and not quiet:
-        size = capacity * capacity * (8 if cfg.run.x64 else 4)
-        print(f"{label or out_dir.name}: note: each checkpoint holds the seed's N x N factor "
-              f"({size / 1e9:.2g} GB); --checkpoint-every 0 saves one only on a signal",
-              file=sys.stderr)
+        _note_factor_checkpoints(label or out_dir.name, capacity, cfg.run.x64,
+                                 "--checkpoint-every 0 saves one only on a signal")
     keys = jax.random.split(jax.random.PRNGKey(cfg.run.seed), k)
     one = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, seeds=1))
     one_dict = json.loads(json.dumps(one.to_dict()))
     label = label or out_dir.name
+    sub_dirs = [out_dir / f"seed-{b:02d}" for b in range(k)]
+    # every completed sub-run's config checked before anything is written
+    done = [_completed_sub_run(d, one_dict, force) if resume else None for d in sub_dirs]
     out_dir.mkdir(parents=True, exist_ok=True)
     _write_atomic(out_dir / "config.json", json.dumps(cfg.to_dict(), indent=2) + "\n")
-    if not resume:  # no sub-run of an older run may pass for one of this run's
-        for old in out_dir.glob("seed-*/summary.json"):
-            old.unlink()
+    if not resume:  # nothing of an older run's sub-runs (summaries, checkpoints) may pass for
+        for old in out_dir.glob("seed-[0-9][0-9]*"):  # this run's on a later --resume
+            if old.is_dir():
+                shutil.rmtree(old)
     subs, rows = [], []
-    for b in range(k):
-        sub_dir = out_dir / f"seed-{b:02d}"
-        sub = _completed_sub_run(sub_dir, one_dict, force) if resume else None
+    for b, (sub_dir, sub) in enumerate(zip(sub_dirs, done)):
         if sub is None:
             (sub_dir / "summary.json").unlink(missing_ok=True)  # until this one completes
             sub = _train(one, sub_dir, f"{label} seed {b + 1}/{k}", quiet, resume, force, stop,
                          last_saved, checkpoint_every, seed_keys=keys[b:b + 1],
                          final_checkpoint=False)
-            if sub.get("status") != "completed":  # intractable: nothing ran for any seed
-                return _report_intractable_from(cfg, out_dir, label, sub)
+            if sub.get("status") != "completed":  # intractable (on this device): the run
+                return _report_intractable_from(cfg, out_dir, label, sub)  # stops there
             for _, old in list_checkpoints(sub_dir):  # N x N per seed; the summary suffices
                 old.unlink()
         subs.append(sub)
@@ -707,9 +715,16 @@ def _train_seed_by_seed(cfg, out_dir, label, quiet, resume, force, stop, last_sa
     return summary
 
 
+def _note_factor_checkpoints(label: str, capacity: int, x64: bool, what: str) -> None:
+    size = capacity * capacity * (8 if x64 else 4)
+    print(f"{label}: note: each checkpoint holds the seed's N x N factor ({size / 1e9:.2g} GB); "
+          f"{what}", file=sys.stderr)
+
+
 def _completed_sub_run(sub_dir: Path, config_dict: dict, force: bool) -> dict | None:
     """The summary of a completed sub-run of :func:`_train_seed_by_seed` in ``sub_dir``, or None;
     a completed one with another config raises :class:`ConfigError` unless ``force``."""
+    from kdpp_jax.checkpoint import config_difference
     try:
         summary = json.loads((sub_dir / "summary.json").read_text())
         saved = json.loads((sub_dir / "config.json").read_text())
@@ -717,8 +732,12 @@ def _completed_sub_run(sub_dir: Path, config_dict: dict, force: bool) -> dict | 
         return None
     if summary.get("status") != "completed":
         return None
-    if saved != config_dict and not force:
-        raise ConfigError(f"--resume: {sub_dir} was run with another config (--force reuses it)")
+    # as a checkpoint's config is checked: a key added to the code since, at its default, is
+    # no difference
+    key = config_difference(saved, config_dict)
+    if key is not None and not force:
+        raise ConfigError(f"--resume: {sub_dir} was run with another config ({key} differs; "
+                          "--force reuses it)")
     return summary
 
 

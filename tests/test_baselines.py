@@ -722,6 +722,7 @@ def test_dpp_fault_keeps_the_whole_previous_state(x64, incremental):
     learner = DppLinearLearner(NanArm(2), LearnerConfig(**TINY_KDPP), algo, dtype=jnp.float64)
     state, m = jax.jit(learner.iteration)(learner.init(), jax.random.PRNGKey(0))
     assert not bool(m["targets_finite"]) and bool(m["state_kept"])
+    assert not bool(m["solve_ok"])  # no sweep solved: kdpp-train logs both faults either way
     assert int(state.samples.count) == 0 and int(state.iteration) == 1
     assert bool(jnp.all(state.weights == 0.0))
 
@@ -815,15 +816,28 @@ def test_kdpp_train_runs_kept_factor_seeds_one_after_another(tmp_path, capsys, r
     assert not list(out.glob("seed-*/ckpt-*"))
     stamp = (out / "seed-00" / "metrics.jsonl").stat().st_mtime_ns
     (out / "metrics.jsonl").unlink()
+    # a sub-run written before a config key existed (the key at its default) is still this run's
+    sub_config = json.loads((out / "seed-00" / "config.json").read_text())
+    assert sub_config["algo"].pop("max_dual_gb") == AlgoConfig().max_dual_gb
+    (out / "seed-00" / "config.json").write_text(json.dumps(sub_config))
     assert main(args + ["--resume", str(out), "--set", "algo.incremental_factor=true"]) == 0
     assert (out / "seed-00" / "metrics.jsonl").stat().st_mtime_ns == stamp
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert rows == rows1
-    # a fresh run reruns every seed: an older completed sub-run does not pass for its own
+    config = (out / "config.json").read_text()
+    assert main(args + ["--resume", str(out), "--set", "algo.incremental_factor=true",
+                        "--set", "kdpp.gamma=0.9"]) == 2  # another value is a difference
+    assert "kdpp.gamma differs" in capsys.readouterr().err
+    assert (out / "config.json").read_text() == config  # refused before anything is written
+    # a fresh run reruns every seed: an older run's completed sub-runs and checkpoints (here of
+    # a seed this run does not have) do not pass for its own on a later --resume
     bogus = json.loads((out / "seed-01" / "summary.json").read_text())
     (out / "seed-01" / "summary.json").write_text(json.dumps(dict(bogus, final_reward=[1.0])))
+    (out / "seed-05").mkdir()
+    (out / "seed-05" / "ckpt-00004.npz").write_bytes(b"an older run's")
     assert main(args + ["--out", str(out), "--set", "algo.incremental_factor=true"]) == 0
     assert json.loads((out / "summary.json").read_text())["final_reward"] == sum1["final_reward"]
+    assert sorted(p.name for p in out.glob("seed-*")) == ["seed-00", "seed-01"]
     # one seed runs in place, its checkpoint (with the factor) resumed into shapes only
     one = tmp_path / "one"
     one_args = [str(cfg), "--quiet", "--seeds", "1", "--set", "algo.name=dpp",

@@ -58,6 +58,7 @@ def test_shipped_configs_are_valid(configs):
         ("run.triangular_solve='cublas'", "run.triangular_solve must be one of 'xla', 'blocked'"),
         ("run.cholesky='potrf'", "run.cholesky must be one of 'xla', 'blocked'"),
         ("algo.jitter_tries=-1", "algo.jitter_tries must lie in [0, 20]"),
+        ("algo.incremental_factor=true", "algo.incremental_factor applies to DPP only"),
         ("kdpp.explore_schedule='linear'", "kdpp.explore_schedule must be one of 'constant', "
                                            "'per_update'"),
         ("env.num_jonts=3", "unknown key env.num_jonts for env 'arm' (did you mean 'num_joints'?)"),
@@ -160,6 +161,13 @@ def test_blocked_solves_are_for_kdpp_only(tmp_path):
 
     learner = build_learner(cfg)
     assert (learner.solve, learner.factor) == ("blocked", "blocked")
+
+
+def test_kept_factor_is_dpp_in_float64_only(tmp_path):
+    kept = ["algo.incremental_factor=true", "algo.name='dpp'"]
+    with pytest.raises(ConfigError, match="incremental_factor needs run.x64 = true"):
+        load_config(write(tmp_path, TINY), kept + ["run.x64=false"])
+    assert load_config(write(tmp_path, TINY), kept).algo.incremental_factor
 
 
 def test_explore_schedule_is_for_the_dpp_learners_only(tmp_path):

@@ -5,6 +5,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -39,6 +40,11 @@ def test_kdpp_plot_learning_curves(tmp_path):
     assert c["test_return"][3, 0] == c["test_return"][1, 0]  # seed 0 froze after iteration 1
     assert main([str(run)]) == 0 and (run / "learning_curves.png").read_bytes()[:4] == b"\x89PNG"
     assert main([str(tmp_path / "missing")]) == 2
+    assert np.all(c["wall_s"][:2] == 0.5)  # a batched run's iteration time, shared by its seeds
+    (run / "summary.json").write_text(json.dumps({"seeds_run": "one after another"}))
+    walls = curves(run)["wall_s"]  # seeds run in turn: each row its own seed's time
+    np.testing.assert_array_equal(walls[:, 0], [1.0, 1.0, 0.5, 0.5])
+    np.testing.assert_array_equal(walls[:, 1], walls[:, 0])
 
 
 def test_draw_arm_writes_png(tmp_path):

@@ -692,7 +692,7 @@ class DppLinearLearner(DualGridLearner):
                                h.gamma, h.eta, c.chunk_size, prec)
 
         def sweep(_, carry):
-            weights, finite, _, _ = carry
+            weights, finite, ok, _, _ = carry
             y, finite_i = fit_on_leading_block(targets, samples, weights, self.block_sizes)
             new_weights = solve_with_factor(factor, y, samples.count, c.chunk_size, prec)
             # K c = L L^T c - sigma^2 c: no kernel pass for the diagnostic
@@ -702,12 +702,13 @@ class DppLinearLearner(DualGridLearner):
             residual = jnp.sqrt(jnp.sum(jnp.square(fitted - y))
                                 / jnp.maximum(sq, jnp.finfo(self.dtype).tiny))
             good = finite_i & grown & jnp.all(jnp.isfinite(new_weights))
-            return jnp.where(good, new_weights, weights), finite & finite_i, sq, residual
+            # solve_ok as the refactoring iteration's: every sweep's solve good
+            return (jnp.where(good, new_weights, weights), finite & finite_i, ok & good, sq,
+                    residual)
 
         zero = jnp.zeros((), self.dtype)
-        weights, targets_finite, target_sq, fit_residual = jax.lax.fori_loop(
-            0, c.sweeps, sweep, (state.weights, jnp.array(True), zero, zero))
-        solve_ok = grown & jnp.all(jnp.isfinite(weights))
+        weights, targets_finite, solve_ok, target_sq, fit_residual = jax.lax.fori_loop(
+            0, c.sweeps, sweep, (state.weights, jnp.array(True), jnp.array(True), zero, zero))
 
         prefs = self.preferences_fn(samples, weights, kernel)
         test, test_metrics, final = greedy_test_rollout(self.env, prefs, c.test_steps)
