@@ -257,6 +257,16 @@ def iteration_step(learner, seeds: int):
                         donate=True)
 
 
+def _cached(learner, key, make):
+    """``make()``, kept on ``learner`` under ``key``: the seeds that run as one-seed sub-runs of
+    one learner share its compiled step (each compiled its own: 27 s of a 2-joint arm's 6 DPP
+    iterations were one seed's compilation on the 2-core CPU)."""
+    cache = learner.__dict__.setdefault("_compiled_steps", {})
+    if key not in cache:
+        cache[key] = make()
+    return cache[key]
+
+
 def run_batched(learner, state, seed_keys, max_iterations: int, on_iteration=None,
                 start_iteration: int = 0, success_at=None, after_iteration=None,
                 memory_limit: int | None = None):
@@ -283,13 +293,15 @@ def run_batched(learner, state, seed_keys, max_iterations: int, on_iteration=Non
     import jax.numpy as jnp
 
     b = seed_keys.shape[0]
-    step = iteration_step(learner, b)
+    step = _cached(learner, ("step", b), lambda: iteration_step(learner, b))
     if hasattr(learner, "place"):  # a sharded learner's state starts where it will stay
         state = learner.place(state)
     success_at = [None] * b if success_at is None else list(success_at)
     if memory_limit is not None and start_iteration < max_iterations:
         keys = jax.vmap(lambda kk: jax.random.fold_in(kk, start_iteration))(seed_keys)
-        step = step.lower(state, keys, jnp.ones((b,), bool)).compile()
+        shapes = tuple((x.shape, str(x.dtype)) for x in jax.tree_util.tree_leaves(state))
+        step = _cached(learner, ("compiled", b, shapes),
+                       lambda: step.lower(state, keys, jnp.ones((b,), bool)).compile())
         need = compiled_bytes(step)
         if need is not None and need > memory_limit:
             raise DoesNotFit(need, memory_limit)
@@ -446,21 +458,22 @@ def train(cfg: Config, out_dir: Path, label: str | None = "kdpp", quiet: bool = 
 
 
 def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoint_every,
-           seed_keys=None, final_checkpoint: bool = True) -> dict:
+           seed_keys=None, final_checkpoint: bool = True, learner=None) -> dict:
     import jax
 
     from kdpp_jax.baselines import Intractable
     from kdpp_jax.checkpoint import list_checkpoints, load_latest_checkpoint, save_checkpoint
 
-    try:
-        learner = build_learner(cfg)
-    except Intractable as e:
-        return _report_intractable(cfg, out_dir, label or out_dir.name, e, resume)
+    if learner is None:
+        try:
+            learner = build_learner(cfg)
+        except Intractable as e:
+            return _report_intractable(cfg, out_dir, label or out_dir.name, e, resume)
     k = cfg.run.seeds
     sequential = getattr(learner, "seed_batching", "") == "sequential"
     if sequential and seed_keys is None and k > 1:
         return _train_seed_by_seed(cfg, out_dir, label, quiet, resume, force, stop, last_saved,
-                                   checkpoint_every, learner.config.store_capacity)
+                                   checkpoint_every, learner)
     if sequential and seed_keys is None and not quiet:  # one seed: its last checkpoint is kept
         _note_factor_checkpoints(label or out_dir.name, learner.config.store_capacity,
                                  cfg.run.x64, "the last one is kept")
@@ -644,7 +657,7 @@ PER_SEED_KEYS = ("iterations_to_success", "final_reward", "test_return", "test_r
 
 
 def _train_seed_by_seed(cfg, out_dir, label, quiet, resume, force, stop, last_saved,
-                        checkpoint_every, capacity: int) -> dict:
+                        checkpoint_every, learner) -> dict:
     """The seeds of a learner whose ``seed_batching`` is ``"sequential"`` (DPP with
     ``algo.incremental_factor``: an N x N factor in each seed's state), one after another, each a
     one-seed run in ``out_dir/seed-XX`` with the key it has in the batched run
@@ -666,6 +679,7 @@ def _train_seed_by_seed(cfg, out_dir, label, quiet, resume, force, stop, last_sa
     from kdpp_jax.checkpoint import list_checkpoints
 
     k = cfg.run.seeds
+    capacity = learner.config.store_capacity
     if checkpoint_every > 0 and not quiet:
         _note_factor_checkpoints(label or out_dir.name, capacity, cfg.run.x64,
                                  "--checkpoint-every 0 saves one only on a signal")
@@ -688,7 +702,7 @@ def _train_seed_by_seed(cfg, out_dir, label, quiet, resume, force, stop, last_sa
             (sub_dir / "summary.json").unlink(missing_ok=True)  # until this one completes
             sub = _train(one, sub_dir, f"{label} seed {b + 1}/{k}", quiet, resume, force, stop,
                          last_saved, checkpoint_every, seed_keys=keys[b:b + 1],
-                         final_checkpoint=False)
+                         final_checkpoint=False, learner=learner)  # one compilation for all
             if sub.get("status") != "completed":  # intractable (on this device): the run
                 return _report_intractable_from(cfg, out_dir, label, sub)  # stops there
             for _, old in list_checkpoints(sub_dir):  # N x N per seed; the summary suffices

@@ -696,7 +696,8 @@ def test_one_seed_step_is_the_iteration_alone(x64):
     from kdpp_jax.train import compiled_bytes, iteration_step, seed_batched
 
     cfg = LearnerConfig(**dict(TINY_KDPP, max_iterations=4, chunk_size=16))
-    learner = DppLinearLearner(PlanarArm(2), cfg, AlgoConfig(incremental_factor=True),
+    learner = DppLinearLearner(PlanarArm(2), cfg,  # one leading block: a smaller program
+                               AlgoConfig(incremental_factor=True, num_block_sizes=1),
                                dtype=jnp.float64)
     state = jax.tree_util.tree_map(lambda x: x[None], learner.init())
     args = (state, train_keys(1, 0), jnp.ones((1,), bool))
@@ -784,12 +785,18 @@ def test_kdpp_train_runs_a_baseline(tmp_path, capsys, restore_x64, baseline_runs
         np.testing.assert_allclose(row["target_rms"], float(m["target_rms"]), rtol=1e-9)
 
 
-def test_kdpp_train_runs_kept_factor_seeds_one_after_another(tmp_path, capsys, restore_x64):
+def test_kdpp_train_runs_kept_factor_seeds_one_after_another(tmp_path, capsys, restore_x64,
+                                                             monkeypatch):
     """DPP with algo.incremental_factor: each seed a sub-run in seed-XX/ with its key of the
-    batched run, so the merged metrics and summary are the batched run's (to rounding); no
-    checkpoint is left; --resume skips the completed sub-runs and rewrites the same results."""
+    batched run, so the merged metrics and summary are the batched run's (to rounding), one
+    learner traced once for all; no checkpoint is left; --resume skips the completed sub-runs
+    and rewrites the same results."""
+    import kdpp_jax.train as train_module
     from kdpp_jax.train import main
 
+    built = []
+    build = train_module.build_learner
+    monkeypatch.setattr(train_module, "build_learner", lambda c: built.append(build(c)) or built[-1])
     cfg = tmp_path / "tiny.toml"
     cfg.write_text(TINY_TOML)
     args = [str(cfg), "--quiet", "--seeds", "2", "--set", "algo.name=dpp"]
@@ -800,6 +807,7 @@ def test_kdpp_train_runs_kept_factor_seeds_one_after_another(tmp_path, capsys, r
         rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
         runs[inc] = (sorted(rows, key=lambda r: (r["seed"], r["iteration"])),
                      json.loads((out / "summary.json").read_text()))
+    assert len(built) == 2 and built[1].trace_count == 1  # both seeds ran one compiled step
     capsys.readouterr()
     (rows0, sum0), (rows1, sum1) = runs["false"], runs["true"]
     assert [(r["seed"], r["iteration"]) for r in rows1] == [(0, 0), (0, 1), (1, 0), (1, 1)]

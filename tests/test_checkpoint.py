@@ -334,3 +334,36 @@ def test_digest_hashes_the_array_bytes_without_copying_them():
     finally:
         tracemalloc.stop()
     assert peak < 1 << 20, peak
+
+
+def test_seed_sub_runs_stopped_in_the_second_seed_resume_to_the_whole_run(tmp_path):
+    """DPP with the kept factor runs its seeds as sub-runs: a SIGTERM in seed 1 (seed 0
+    completed) leaves seed 1's checkpoint, and --resume reuses seed 0, continues seed 1 from
+    there and merges the metrics and summary of the uninterrupted run."""
+    cfg = write(tmp_path, TINY6)
+    kept = ["--seeds", 2, "--set", "algo.name=dpp", "--set", "algo.incremental_factor=true",
+            "--set", "algo.num_block_sizes=1", "--checkpoint-every", 1]  # one block: a smaller
+    # program to trace in each of the three processes
+    ref = tmp_path / "ref"
+    rc, text = run([cfg, *kept, "--out", ref, "--quiet"], ref, "ref.log")  # first: the others
+    assert rc == 0, text  # find its program in the compilation cache
+    out = tmp_path / "run"
+    stopped, log = start([cfg, *kept, "--out", out], out, "stopped.log")
+    try:
+        wait_for(out / "seed-01" / "ckpt-00001.npz", stopped)
+        stopped.send_signal(signal.SIGTERM)
+        assert stopped.wait(timeout=120) == 143
+    finally:
+        if stopped.poll() is None:
+            stopped.kill()
+    log.seek(0)
+    assert "Traceback" not in log.read()
+    assert (out / "seed-00" / "summary.json").exists() and not (out / "summary.json").exists()
+    assert list_checkpoints(out / "seed-01") and not list_checkpoints(out / "seed-00")
+    stamp = (out / "seed-00" / "metrics.jsonl").stat().st_mtime_ns
+    rc, text = run([cfg, *kept, "--resume", out, "--quiet"], out, "resumed.log")
+    assert rc == 0, text
+    assert (out / "seed-00" / "metrics.jsonl").stat().st_mtime_ns == stamp  # not run again
+    assert rows(out) == rows(ref)
+    assert summary(out) == summary(ref)
+    assert not list_checkpoints(out / "seed-01")  # a completed sub-run keeps none
