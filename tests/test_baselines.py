@@ -815,9 +815,14 @@ def test_kdpp_train_runs_kept_factor_seeds_one_after_another(tmp_path, capsys, r
         assert (r0["seed"], r0["iteration"]) == (r1["seed"], r1["iteration"])
         for key in ("test_return", "target_rms", "final_reward"):
             np.testing.assert_allclose(r1[key], r0[key], rtol=1e-7)
-    for key in ("seeds", "status", "feature_count", "iterations_to_success", "dictionary_size",
-                "samples_dropped", "iterations_run", "success_rate"):
-        assert sum1[key] == sum0[key], key
+    # every key of the batched run's summary (a per-seed key missing from PER_SEED_KEYS would
+    # take seed 0's value here), the floats to rounding; the times are the runs' own
+    assert set(sum1) == set(sum0) | {"seeds_run"}
+    for key in set(sum0) - {"wall_s", "wall_s_per_iteration", "peak_memory_bytes"}:
+        if key in ("final_reward", "test_return"):
+            np.testing.assert_allclose(sum1[key], sum0[key], rtol=1e-7, err_msg=key)
+        else:
+            assert sum1[key] == sum0[key], key
     out = tmp_path / "true"
     assert sorted(p.name for p in out.iterdir()) == [
         "config.json", "metrics.jsonl", "seed-00", "seed-01", "summary.json"]
