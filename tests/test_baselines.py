@@ -25,12 +25,15 @@ from kdpp_jax.baselines.dpp_linear import (
     extend_factor_rows,
     factor_product,
     fit_on_leading_block,
+    next_state_preferences,
     ridge_dual_solve,
     solve_with_factor,
 )
 from kdpp_jax.baselines.features import (
     action_rbf_grid,
     action_table_gram,
+    dual_action_weights,
+    dual_preferences,
     explicit_grid_features,
     grid_gram,
     rbf_grid,
@@ -322,6 +325,56 @@ def test_kept_factor_grows_and_solves_as_a_float64_cholesky(x64, rng):
     bad = jnp.asarray(-np.eye(b, n))  # K22 + sigma^2 I not positive definite
     _, ok = extend_factor_rows(jnp.zeros((n, n)), bad, 0, sigma, block, block)
     assert not bool(ok)
+
+
+@pytest.mark.parametrize("layout", ["trajectories", "shuffled"])
+def test_next_state_preferences_equal_their_direct_evaluation(x64, rng, layout):
+    """Psi(s', .) taken from the next stored sample where its state is s' (trajectories of 5
+    steps: 18 of 23 samples, across 8-row chunk boundaries) equals the direct evaluation at
+    every next state, and so does a store in no order (every row evaluated); padding rows are 0.
+    The targets from it equal the primal reference on explicit features."""
+    gamma, eta = 0.9, 0.7
+    store, state_grid, table, phi, _ = random_problem(rng)
+    n, steps = 23, 5
+    walk = [rng.uniform([-1.0, 0.0], [1.0, 2.0])]
+    obs, nxt = [], []
+    for t in range(n):  # trajectory t // steps; a new start after its last step
+        step = np.clip(walk[-1] + rng.normal(scale=0.3, size=2), [-1.0, 0.0], [1.0, 2.0])
+        obs.append(walk[-1])
+        nxt.append(step)
+        walk.append(step if (t + 1) % steps else rng.uniform([-1.0, 0.0], [1.0, 2.0]))
+    obs, nxt = np.array(obs), np.array(nxt)
+    if layout == "shuffled":
+        perm = rng.permutation(n)
+        obs, nxt = obs[perm], nxt[perm]
+    follows = np.all(nxt[:-1] == obs[1:], axis=1)
+    assert follows.sum() == (18 if layout == "trajectories" else 0)
+    act, rew = rng.integers(0, 9, size=n), rng.normal(size=n)
+    store = padded_store(obs, act, rew, nxt, 32)
+    kernel = store_state_kernel(store.obs, state_grid)
+    c = jnp.where(store.mask, jnp.asarray(rng.normal(size=32)), 0.0)
+    w = dual_action_weights(c, store.action, table, store.mask)
+    psi_s = dual_preferences(kernel, store.obs, w)
+    got = jax.jit(next_state_preferences, static_argnums=(3, 4))(store, psi_s, w, kernel, 8)
+    want = dual_preferences(kernel, store.next_obs, w)
+    np.testing.assert_allclose(got[:n], want[:n], rtol=1e-13, atol=1e-13)
+    assert not np.any(np.asarray(got[n:]))
+
+    theta = phi(obs, act).T @ np.asarray(c[:n])
+
+    def psi_all(states):
+        return np.stack([phi(states, np.full(len(states), a)) @ theta for a in range(9)], 1)
+
+    def mop(p):
+        e = np.exp(eta * (p - p.max(1, keepdims=True)))
+        return (e / e.sum(1, keepdims=True) * p).sum(1)
+
+    ps, pn = psi_all(obs), psi_all(nxt)
+    y_ref = ps[np.arange(n), act] + rew + gamma * mop(pn) - mop(ps)
+    y, finite = dpp_targets(store, c, kernel, table, gamma, eta, 8)
+    assert bool(finite)
+    np.testing.assert_allclose(y[:n], y_ref, rtol=1e-10, atol=1e-10)
+    np.testing.assert_array_equal(y[n:], 0.0)
 
 
 def test_dpp_targets_are_those_of_the_dual_system(x64, rng):

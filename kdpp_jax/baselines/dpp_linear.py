@@ -181,37 +181,65 @@ def iteration_metrics(env, state, new_state, good, tr, test, test_metrics, final
 # The DPP pieces
 
 
-def chunk_targets(store: SampleStore, i, w, state_kernel: Callable, gamma, eta, chunk_size: int,
-                  precision=HIGHEST):
-    """DPP targets (Eq. 9) of chunk ``i`` of the store under the dual action weights ``w``
-    (``(|A|, N)``, :func:`~.features.dual_action_weights`). Returns ``(action, valid, state
-    kernel (c, N) of the chunk against the store, targets (c,), 0 past the count)``."""
-    obs, act, rew, nxt, valid = store_chunk(store, i, chunk_size)
-    ks = state_kernel(obs)  # (c, N)
-    psi_s = jnp.matmul(ks, w.T, precision=precision)  # (c, A)
-    psi_next = dual_preferences(state_kernel, nxt, w, precision)  # (c, A)
-    psi_sa = jnp.take_along_axis(psi_s, act[:, None], axis=1)[:, 0]
-    y_i = jnp.where(valid, dpp_target(psi_sa, psi_s, psi_next, rew, gamma, eta), 0.0)
-    return act, valid, ks, y_i
+def next_state_preferences(store: SampleStore, psi_s, w, state_kernel: Callable,
+                           chunk_size: int, precision=HIGHEST) -> jax.Array:
+    """``Psi(s'_n, .)`` for every stored sample, ``(N, |A|)``, from ``psi_s = Psi(s_n, .)``.
+
+    A stored sample's next state is, bit for bit, the state of the sample after it in the store
+    for every step of a trajectory but its last (the rollouts append trajectory by trajectory),
+    so its preferences are ``psi_s``'s next row; only the rest (about one sample in J) are
+    evaluated, ``chunk_size`` at a time, gathered to the front. Exact in any layout: a store
+    without that order has every row evaluated. Rows at and past the count are 0."""
+    valid = store.mask
+    same = jnp.all(store.next_obs[:-1] == store.obs[1:], axis=1) & valid[1:]
+    follows = jnp.concatenate([same, jnp.zeros((1,), bool)])
+    shifted = jnp.concatenate([psi_s[1:], jnp.zeros_like(psi_s[:1])])
+    out = jnp.where(follows[:, None], shifted, 0.0)
+    rest = valid & ~follows
+    order = jnp.argsort(~rest, stable=True)  # the rows to evaluate first: a permutation
+    num_rest = jnp.sum(rest, dtype=jnp.int32)
+
+    def body(carry):
+        i, out = carry
+        idx = jax.lax.dynamic_slice_in_dim(order, i * chunk_size, chunk_size)
+        live = i * chunk_size + jnp.arange(chunk_size) < num_rest
+        vals = dual_preferences(state_kernel, store.next_obs[idx], w, precision)
+        return i + 1, out.at[idx].set(jnp.where(live[:, None], vals, out[idx]))
+
+    _, out = jax.lax.while_loop(lambda c: c[0] * chunk_size < num_rest, body,
+                                (jnp.zeros((), jnp.int32), out))
+    return out
+
+
+def stored_targets(store: SampleStore, psi_s, w, state_kernel: Callable, gamma, eta,
+                   chunk_size: int, precision=HIGHEST):
+    """DPP targets (Eq. 9) of every stored sample from ``psi_s = Psi(s_n, .)`` (``(N, |A|)``)
+    under the dual action weights ``w``: ``(y (N,), 0 past the count; whether all are finite)``."""
+    psi_next = next_state_preferences(store, psi_s, w, state_kernel, chunk_size, precision)
+    psi_sa = jnp.take_along_axis(psi_s, store.action[:, None], axis=1)[:, 0]
+    y = jnp.where(store.mask,
+                  dpp_target(psi_sa, psi_s, psi_next, store.reward, gamma, eta), 0.0)
+    return y, jnp.all(jnp.isfinite(y))
 
 
 def dpp_targets(store: SampleStore, c, state_kernel: Callable, action_table, gamma, eta,
                 chunk_size: int, precision=HIGHEST):
     """DPP targets (Eq. 9) of every stored sample under the dual weights ``c``, ``chunk_size``
-    rows at a time, without the system (:func:`dpp_dual_system` builds both). Returns ``(y (N,),
-    0 on padding; whether every target is finite)``."""
+    rows at a time, without the system (:func:`dpp_dual_system` builds both): one kernel pass
+    over the stored states, the next states taken from it (:func:`next_state_preferences`).
+    Returns ``(y (N,), 0 on padding; whether every target is finite)``."""
     w = dual_action_weights(c, store.action, action_table, store.mask)  # (A, N)
     num_chunks = filled_chunks(store, chunk_size)
 
     def body(carry):
-        i, y, finite = carry
-        _, _, _, y_i = chunk_targets(store, i, w, state_kernel, gamma, eta, chunk_size, precision)
-        y = jax.lax.dynamic_update_slice_in_dim(y, y_i, i * chunk_size, axis=0)
-        return i + 1, y, finite & jnp.all(jnp.isfinite(y_i))
+        i, psi = carry
+        obs = jax.lax.dynamic_slice_in_dim(store.obs, i * chunk_size, chunk_size, axis=0)
+        psi_i = dual_preferences(state_kernel, obs, w, precision)  # (c, A)
+        return i + 1, jax.lax.dynamic_update_slice_in_dim(psi, psi_i, i * chunk_size, axis=0)
 
-    init = (jnp.zeros((), jnp.int32), jnp.zeros((store.capacity,), c.dtype), jnp.array(True))
-    _, y, finite = jax.lax.while_loop(lambda s: s[0] < num_chunks, body, init)
-    return y, finite
+    init = (jnp.zeros((), jnp.int32), jnp.zeros((store.capacity, w.shape[0]), c.dtype))
+    _, psi_s = jax.lax.while_loop(lambda s: s[0] < num_chunks, body, init)
+    return stored_targets(store, psi_s, w, state_kernel, gamma, eta, chunk_size, precision)
 
 
 def dpp_dual_system(store: SampleStore, c, state_kernel: Callable, action_table, gamma, eta, sigma,
@@ -235,19 +263,21 @@ def dpp_dual_system(store: SampleStore, c, state_kernel: Callable, action_table,
     w = dual_action_weights(c, store.action, action_table, mask)  # (A, N)
     num_chunks = filled_chunks(store, chunk_size)
 
-    def body(carry):
-        i, system, y, finite = carry
-        act, valid, ks, y_i = chunk_targets(store, i, w, state_kernel, gamma, eta, chunk_size,
-                                            precision)
+    def body(carry):  # K's rows and Psi at the stored states from one kernel pass
+        i, system, psi = carry
+        obs, act, _, _, valid = store_chunk(store, i, chunk_size)
+        ks = state_kernel(obs)  # (c, N)
         block = jnp.where(valid[:, None] & mask[None, :],
                           ks * action_table[act][:, store.action], 0.0)  # (c, N) rows of K
         system = jax.lax.dynamic_update_slice_in_dim(system, block, i * chunk_size, axis=0)
-        y = jax.lax.dynamic_update_slice_in_dim(y, y_i, i * chunk_size, axis=0)
-        return i + 1, system, y, finite & jnp.all(jnp.isfinite(y_i))
+        psi = jax.lax.dynamic_update_slice_in_dim(
+            psi, jnp.matmul(ks, w.T, precision=precision), i * chunk_size, axis=0)
+        return i + 1, system, psi
 
-    init = (jnp.zeros((), jnp.int32), jnp.zeros((n, n), c.dtype), jnp.zeros((n,), c.dtype),
-            jnp.array(True))
-    _, system, y, finite = jax.lax.while_loop(lambda s: s[0] < num_chunks, body, init)
+    init = (jnp.zeros((), jnp.int32), jnp.zeros((n, n), c.dtype),
+            jnp.zeros((n, w.shape[0]), c.dtype))
+    _, system, psi_s = jax.lax.while_loop(lambda s: s[0] < num_chunks, body, init)
+    y, finite = stored_targets(store, psi_s, w, state_kernel, gamma, eta, chunk_size, precision)
     diag = jnp.arange(n)
     system = system.at[diag, diag].add(jnp.where(mask, jnp.square(sigma), 1.0).astype(c.dtype))
     return system, y, finite
