@@ -690,8 +690,10 @@ def bench_dpp(quick: bool) -> list[dict]:
         cfg = LearnerConfig(num_trajectories=20, steps_per_trajectory=50, test_steps=50,
                             max_iterations=t_max, chunk_size=256 if quick else 2048)
         weights = {}
-        for form, algo in (("refactor", AlgoConfig(jitter_tries=0)),
-                           ("kept factor", AlgoConfig(incremental_factor=True))):
+        blocks = 1 if quick else AlgoConfig().num_block_sizes  # quick: one branch to compile
+        for form, algo in (("refactor", AlgoConfig(jitter_tries=0, num_block_sizes=blocks)),
+                           ("kept factor", AlgoConfig(incremental_factor=True,
+                                                      num_block_sizes=blocks))):
             learner = DppLinearLearner(PlanarArm(10), cfg, algo, dtype=jnp.float64)
             state = dpp_store_before_last(learner, t_max)
             if algo.incremental_factor:
@@ -699,11 +701,12 @@ def bench_dpp(quick: bool) -> list[dict]:
             start = int(state.samples.count)
             step = jax.jit(learner.iteration).lower(state, jax.random.PRNGKey(1)).compile()
             # memory as kdpp-train compiles it, the state donated (the kept factor then counts
-            # once); the timed program keeps its input, so that it can be called again
-            need = compiled_bytes(jax.jit(learner.iteration, donate_argnums=0).lower(
-                state, jax.random.PRNGKey(1)).compile())
+            # once); the timed program keeps its input, so that it can be called again. Not in
+            # the quick run (a smoke test: one compilation per form saved)
+            need = None if quick else compiled_bytes(jax.jit(
+                learner.iteration, donate_argnums=0).lower(state, jax.random.PRNGKey(1)).compile())
             t, first = timeit(lambda s, f=step: f(s, jax.random.PRNGKey(1)), state,
-                              repeats=2 if quick else 3, budget_s=120.0)
+                              repeats=1 if quick else 3, budget_s=120.0)
             new, m = step(state, jax.random.PRNGKey(1))
             weights[form] = np.asarray(new.weights)
             n = cfg.store_capacity

@@ -852,7 +852,8 @@ def test_kdpp_train_runs_kept_factor_seeds_one_after_another(tmp_path, capsys, r
     monkeypatch.setattr(train_module, "build_learner", lambda c: built.append(build(c)) or built[-1])
     cfg = tmp_path / "tiny.toml"
     cfg.write_text(TINY_TOML)
-    args = [str(cfg), "--quiet", "--seeds", "2", "--set", "algo.name=dpp"]
+    args = [str(cfg), "--quiet", "--seeds", "2", "--set", "algo.name=dpp",
+            "--set", "algo.num_block_sizes=1"]  # one leading block: less to compile
     runs = {}
     for inc in ("false", "true"):
         out = tmp_path / inc
