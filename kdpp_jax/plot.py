@@ -5,8 +5,8 @@ per iteration, each as the mean over seeds with a min-max band. A seed that met 
 criterion is frozen, so its last logged value is carried forward. Wall time is that of one
 iteration of every seed: shared by the seeds of a batched run, summed over the seeds of a run
 whose seeds ran one after another (its summary's ``seeds_run``), as ``scripts/reproduce.py``
-reads it. Several run directories share the
-figure (one colour each), for comparisons. Needs matplotlib (``pip install kdpp-jax[plot]``).
+reads it. Several run directories share the figure (one colour each), for comparisons. Needs
+matplotlib (``pip install kdpp-jax[plot]``).
 """
 
 from __future__ import annotations

@@ -91,6 +91,20 @@ def random_problem(rng, n=20, capacity=32):
     return store, state_grid, table, phi, (obs, act, rew, nxt)
 
 
+def primal_dpp_targets(phi, theta, obs, act, rew, nxt, gamma, eta):
+    """Eq. 9's targets in numpy on explicit features ``phi(states, actions)`` of the 9 actions,
+    Psi = phi^T theta: the float64 reference of the dual forms."""
+    def psi_all(states):
+        return np.stack([phi(states, np.full(len(states), a)) @ theta for a in range(9)], 1)
+
+    def mop(p):
+        e = np.exp(eta * (p - p.max(1, keepdims=True)))
+        return (e / e.sum(1, keepdims=True) * p).sum(1)
+
+    ps, pn = psi_all(obs), psi_all(nxt)
+    return ps[np.arange(len(obs)), act] + rew + gamma * mop(pn) - mop(ps)
+
+
 # --- features ------------------------------------------------------------------------------------
 
 
@@ -173,17 +187,7 @@ def test_dual_dpp_ridge_equals_primal_ridge(x64, rng):
     y, finite, c, info, fitted = solve(store, jnp.asarray(c0))
 
     big_phi = phi(obs, act)  # (n, 81)
-    theta0 = big_phi.T @ c0[:n]
-
-    def psi_all(states):
-        return np.stack([phi(states, np.full(len(states), a)) @ theta0 for a in range(9)], 1)
-
-    def mop(p):
-        w = np.exp(eta * (p - p.max(1, keepdims=True)))
-        return (w / w.sum(1, keepdims=True) * p).sum(1)
-
-    ps, pn = psi_all(obs), psi_all(nxt)
-    y_ref = ps[np.arange(n), act] + rew + gamma * mop(pn) - mop(ps)
+    y_ref = primal_dpp_targets(phi, big_phi.T @ c0[:n], obs, act, rew, nxt, gamma, eta)
     theta = np.linalg.solve(big_phi.T @ big_phi + sigma**2 * np.eye(81), big_phi.T @ y_ref)
     assert bool(finite) and bool(info.ok)
     np.testing.assert_allclose(y[:n], y_ref, rtol=1e-10, atol=1e-10)
@@ -361,16 +365,7 @@ def test_next_state_preferences_equal_their_direct_evaluation(x64, rng, layout):
     assert not np.any(np.asarray(got[n:]))
 
     theta = phi(obs, act).T @ np.asarray(c[:n])
-
-    def psi_all(states):
-        return np.stack([phi(states, np.full(len(states), a)) @ theta for a in range(9)], 1)
-
-    def mop(p):
-        e = np.exp(eta * (p - p.max(1, keepdims=True)))
-        return (e / e.sum(1, keepdims=True) * p).sum(1)
-
-    ps, pn = psi_all(obs), psi_all(nxt)
-    y_ref = ps[np.arange(n), act] + rew + gamma * mop(pn) - mop(ps)
+    y_ref = primal_dpp_targets(phi, theta, obs, act, rew, nxt, gamma, eta)
     y, finite = dpp_targets(store, c, kernel, table, gamma, eta, 8)
     assert bool(finite)
     np.testing.assert_allclose(y[:n], y_ref, rtol=1e-10, atol=1e-10)
