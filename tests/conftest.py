@@ -25,7 +25,8 @@ from kdpp_jax.dictionary import grow_dictionary
 # Many tests compile the same programs: the learner's iteration for the same tiny config in several
 # modules, and the kdpp-train subprocesses of the checkpoint, script and reproduce tests (a resumed
 # run compiles exactly what the run it resumes compiled). JAX's persistent compilation cache, in a
-# directory made for this session and inherited by the subprocesses through the environment, lets
+# directory made for this session and inherited through the environment by the pytest-xdist workers
+# (started after this hook runs in the controller) and the subprocesses they start, lets
 # each such program compile once: about a fifth of the suite's time on a 2-core machine. It changes
 # what is compiled not at all (the cache key is the program), only how often. A user's own
 # JAX_COMPILATION_CACHE_DIR is kept and not removed.
