@@ -33,7 +33,7 @@ from kdpp_jax.dictionary import Dictionary
 from kdpp_jax.kernels import HIGHEST, KernelParams, action_gram, state_gram
 from kdpp_jax.linalg import lower_solve
 from kdpp_jax.regression import whitened_gram
-from kdpp_jax.samples import SampleStore
+from kdpp_jax.samples import SampleStore, filled_chunks, store_chunk
 
 #: new dictionary points per step of :func:`extend_gram`: the work follows the points actually
 #: added (the loop runs ceil(dM / GRAM_BLOCK) steps), not the number of candidates offered
@@ -52,21 +52,10 @@ def sample_kernel(d: Dictionary, ka, obs, action, valid, params: KernelParams, p
     return jnp.where(valid[:, None], ks * ka[action], 0.0)
 
 
-def store_chunk(store: SampleStore, i, chunk_size: int):
-    """Chunk i of the store: ``(obs, action, reward, next_obs, valid)``."""
-    def sl(x):
-        return jax.lax.dynamic_slice_in_dim(x, i * chunk_size, chunk_size, axis=0)
-
-    valid = i * chunk_size + jnp.arange(chunk_size) < store.count
-    return sl(store.obs), sl(store.action), sl(store.reward), sl(store.next_obs), valid
-
-
 def fold_chunks(store: SampleStore, chunk_size: int, fn, init):
     """``carry = fn(carry, i)`` over the chunks that hold samples (a while loop over
     ``ceil(count / chunk)`` of them), memory O(chunk x C)."""
-    if store.capacity % chunk_size:
-        raise ValueError(f"store capacity {store.capacity} is not a multiple of chunk {chunk_size}")
-    num_chunks = (store.count + chunk_size - 1) // chunk_size
+    num_chunks = filled_chunks(store, chunk_size)
     _, carry = jax.lax.while_loop(lambda c: c[0] < num_chunks, lambda c: (c[0] + 1, fn(c[1], c[0])),
                                   (jnp.zeros((), jnp.int32), init))
     return carry

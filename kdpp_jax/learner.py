@@ -35,7 +35,6 @@ from kdpp_jax.gram import (
     fold_chunks,
     masked_action_gram,
     sample_kernel,
-    store_chunk,
     stored_gram,
 )
 from kdpp_jax.kernels import HIGHEST, KernelParams, state_gram
@@ -59,7 +58,14 @@ from kdpp_jax.rollout import (
     rollout_from_keys,
     softmax_policy,
 )
-from kdpp_jax.samples import SampleStore, append_samples, empty_store
+from kdpp_jax.samples import (
+    SampleStore,
+    append_samples,
+    empty_store,
+    next_state_piece,
+    next_state_values,
+    store_chunk,
+)
 
 #: the mesh axis that samples and trajectories are split over (see :class:`Learner`)
 DATA_AXIS = "data"
@@ -142,13 +148,22 @@ class LearnerState(NamedTuple):
 
 
 def _chunk_targets(d: Dictionary, w, ka, store: SampleStore, i, action_codes, params, gamma, eta,
-                   chunk_size: int, precision):
+                   chunk_size: int, precision, piece: int | None):
     """Lines 16-19 on chunk i of the store: ``(y, knm)``, the DPP targets (Eq. 9, zero on padding)
-    and the chunk's kernel against the dictionary."""
+    and the chunk's kernel against the dictionary. ``Psi(s', .)`` is the next row's ``Psi(s, .)``
+    where the next state is the next row's state (:func:`kdpp_jax.samples.next_state_values`),
+    the rest evaluated ``piece`` rows at a time (``None``: every row, directly)."""
     obs, act, rew, nxt, valid = store_chunk(store, i, chunk_size)
     ks = state_gram(obs, d.states, params, precision)  # (c, C)
     psi_s = jnp.matmul(ks, w.weights.T, precision=precision)  # (c, A)
-    psi_next = preferences_from_weights(nxt, d, w, params, precision)  # (c, A)
+
+    def evaluate(states):
+        return preferences_from_weights(states, d, w, params, precision)
+
+    if piece is None:
+        psi_next = evaluate(nxt)  # (c, A)
+    else:
+        psi_next = next_state_values(obs, nxt, valid, psi_s, evaluate, piece)
     psi_sa = jnp.take_along_axis(psi_s, act[:, None], axis=1)[:, 0]
     y = jnp.where(valid, dpp_target(psi_sa, psi_s, psi_next, rew, gamma, eta), 0.0)
     knm = jnp.where(valid[:, None], ks * ka[act], 0.0)  # (c, C) k([s_n, a_n], x~_m)
@@ -156,7 +171,7 @@ def _chunk_targets(d: Dictionary, w, ka, store: SampleStore, i, action_codes, pa
 
 
 def _fold_targets(d: Dictionary, alpha, store: SampleStore, action_codes, params, gamma, eta,
-                  chunk_size: int, precision, add, init):
+                  chunk_size: int, precision, add, init, piece: int | None):
     """Lines 16-19 over the chunks of the store that hold samples: ``acc = add(acc, y, knm)`` per
     chunk (:func:`_chunk_targets`), with whether every target was finite and ``y . y``."""
     w = action_weights(d, alpha, action_codes, params, precision)  # (A, C)
@@ -165,7 +180,7 @@ def _fold_targets(d: Dictionary, alpha, store: SampleStore, action_codes, params
     def fn(carry, i):
         acc, finite, sq = carry
         y, knm = _chunk_targets(d, w, ka, store, i, action_codes, params, gamma, eta, chunk_size,
-                                precision)
+                                precision, piece)
         return add(acc, y, knm), finite & jnp.all(jnp.isfinite(y)), sq + y @ y
 
     return fold_chunks(store, chunk_size, fn, (init, jnp.array(True), jnp.zeros((), alpha.dtype)))
@@ -181,13 +196,19 @@ def dpp_targets(
     eta,
     chunk_size: int,
     precision=HIGHEST,
+    next_piece: int | None = None,
 ):
     """Lines 16-19, streamed over the chunks of the store that hold samples: the DPP target y_n
     (Eq. 9) of every stored sample, reduced to ``K_MN y`` (C,) (line 20's right-hand side before
-    whitening). Also returns whether every target was finite and ``y . y`` (a diagnostic)."""
+    whitening). Also returns whether every target was finite and ``y . y`` (a diagnostic).
+
+    ``next_piece``: with it, ``Psi(s', .)`` is read from the next row where the next state is the
+    next row's state and only the rest are evaluated, ``next_piece`` rows at a time (for a store
+    of J-step trajectories, ``kdpp_jax.samples.next_state_piece(chunk_size, J)`` rows hold a
+    chunk's rest); without it every next state is evaluated. The same targets either way."""
     return _fold_targets(d, alpha, store, action_codes, params, gamma, eta, chunk_size, precision,
                          lambda u, y, knm: u + jnp.matmul(y, knm, precision=precision),
-                         jnp.zeros((d.capacity,), alpha.dtype))
+                         jnp.zeros((d.capacity,), alpha.dtype), next_piece)
 
 
 def dpp_normal_equations(
@@ -201,16 +222,18 @@ def dpp_normal_equations(
     chunk_size: int,
     precision=HIGHEST,
     solve: str = "xla",
+    next_piece: int | None = None,
 ):
     """Lines 16-19 and the whitened normal equations of line 20 from scratch, streamed over the
     chunks that hold samples: each chunk's ``P = L^-1 K_MN`` gives both ``P P^T`` and ``P y``, so
     the two are rounded consistently (the float32 path, and the reference of the float64 one).
-    Returns the equations, whether every target was finite and ``y . y``."""
+    Returns the equations, whether every target was finite and ``y . y``. ``next_piece`` as in
+    :func:`dpp_targets`."""
     def add(eqs, y, knm):
         return add_normal_equations(eqs, normal_equations(d.chol, knm, y, precision, solve))
 
     return _fold_targets(d, alpha, store, action_codes, params, gamma, eta, chunk_size, precision,
-                         add, zero_normal_equations(d.capacity, alpha.dtype))
+                         add, zero_normal_equations(d.capacity, alpha.dtype), next_piece)
 
 
 class Learner:
@@ -265,6 +288,10 @@ class Learner:
         #: ``P P^T`` kept and updated across iterations (float64) or recomputed (float32); see
         #: :meth:`regression`
         self.incremental_gram = self.dtype == jnp.float64
+        #: rows per piece of the next states a chunk of the target pass evaluates: the rest are
+        #: the next rows' states (:func:`kdpp_jax.samples.next_state_values`), since the store
+        #: appends whole J-step trajectories; this holds a chunk's trajectory ends and last row
+        self.next_piece = next_state_piece(config.chunk_size, config.steps_per_trajectory)
         #: incremented each time ``iteration`` is traced (a retracing guard for tests)
         self.trace_count = 0
         cap = int(config.dictionary_capacity)
@@ -345,7 +372,8 @@ class Learner:
     def targets(self, d: Dictionary, alpha, store: SampleStore, params, gamma, eta):
         """:func:`dpp_targets` over this device's block, summed over the mesh."""
         u, finite, sq = dpp_targets(d, alpha, self._local_store(store), self.action_codes, params,
-                                    gamma, eta, self.config.chunk_size, self.precision)
+                                    gamma, eta, self.config.chunk_size, self.precision,
+                                    self.next_piece)
         u, bad, sq = self._sum((u, (~finite).astype(sq.dtype), sq))
         return u, bad == 0, sq
 
@@ -353,7 +381,7 @@ class Learner:
         """:func:`dpp_normal_equations` over this device's block, summed over the mesh."""
         eqs, finite, sq = dpp_normal_equations(
             d, alpha, self._local_store(store), self.action_codes, params, gamma, eta,
-            self.config.chunk_size, self.precision, self.solve)
+            self.config.chunk_size, self.precision, self.solve, self.next_piece)
         eqs, bad, sq = self._sum((eqs, (~finite).astype(sq.dtype), sq))
         return eqs, bad == 0, sq
 

@@ -11,7 +11,7 @@ from kdpp_jax.blocks import leading_block_sizes
 from kdpp_jax.learner import LearnerConfig, make_learner
 from kdpp_jax.platform import batched_lapack_can_deadlock
 from kdpp_jax.train import seed_batched, stack_states
-from kdpp_jax.samples import append_samples, empty_store
+from kdpp_jax.samples import append_samples, empty_store, next_state_piece, next_state_values
 from kdpp_jax.rollout import Transitions
 
 SMALL = dict(num_trajectories=6, steps_per_trajectory=15, test_steps=15, max_iterations=8,
@@ -183,6 +183,55 @@ def test_sample_store_refuses_overflow_whole():
     np.testing.assert_array_equal(store.reward, [1] * 8 + [0, 0])
 
 
+@pytest.mark.parametrize("layout", ["trajectories", "shuffled"])
+def test_next_state_values_read_the_next_row_and_evaluate_the_rest(rng, layout):
+    """f(s') for 33 stored rows of 5-step trajectories (4 rows of padding): equal bit for bit to
+    evaluating every next state, with only the 6 trajectory ends and the last row evaluated (two
+    trips of a piece of 4); a shuffled store has every row evaluated, and is still exact."""
+    rows, n, steps = 37, 33, 5
+    obs = rng.normal(size=(rows, 2)).astype(np.float32)
+    nxt = rng.normal(size=(rows, 2)).astype(np.float32)
+    within = np.arange(rows - 1) % steps != steps - 1
+    nxt[:-1][within] = obs[1:][within]
+    if layout == "shuffled":
+        perm = rng.permutation(n)
+        obs[:n], nxt[:n] = obs[perm], nxt[perm]
+    valid = np.arange(rows) < n
+
+    def f(s):  # (R, 2) -> (R, 3), row by row
+        return jnp.stack([jnp.sin(s[:, 0]), s[:, 0] * s[:, 1], jnp.exp(-s[:, 1])], axis=1)
+
+    evaluated = []
+
+    def evaluate(s):
+        jax.debug.callback(lambda: evaluated.append(1))
+        return f(s)
+
+    for piece, trips in ((4, 2), (next_state_piece(rows, steps), 1)):
+        evaluated.clear()
+        got = jax.jit(lambda o, x, v: next_state_values(o, x, v, f(o), evaluate, piece))(
+            obs, nxt, valid)
+        want = np.where(valid[:, None], np.asarray(f(jnp.asarray(nxt))), 0.0)
+        np.testing.assert_array_equal(got, want)
+        if layout == "trajectories":
+            assert len(evaluated) == trips, (piece, evaluated)
+        else:
+            assert len(evaluated) == -(-n // piece)
+    assert next_state_piece(rows, steps) == 16 and next_state_piece(2048, 50) == 48
+
+
+@pytest.mark.parametrize("rows,steps", [(64, 5), (2048, 50), (100, 100), (7, 3), (8, 1)])
+def test_next_state_piece_holds_the_rest_of_any_chunk(rows, steps):
+    """Wherever a chunk of ``rows`` starts in a store of whole ``steps``-step trajectories, its
+    trajectory ends and its last row fit in one piece."""
+    piece = next_state_piece(rows, steps)
+    assert piece <= rows
+    for start in range(steps):
+        j = start + np.arange(rows)
+        rest = (j % steps == steps - 1) | (np.arange(rows) == rows - 1)
+        assert rest.sum() <= piece, (start, rest.sum(), piece)
+
+
 def test_learner_never_imports_envs():
     root = pathlib.Path(__file__).resolve().parents[1] / "kdpp_jax"
     for path in root.glob("*.py"):
@@ -190,9 +239,14 @@ def test_learner_never_imports_envs():
         assert "import envs" not in text and "from envs" not in text, path
 
 
-def test_dpp_normal_equations_match_dense_reference(x64, rng):
+@pytest.mark.parametrize("layout,next_piece", [("random", None), ("random", 8),
+                                               ("trajectories", 8), ("trajectories", 16)])
+def test_dpp_normal_equations_match_dense_reference(x64, rng, layout, next_piece):
     """Lines 16-20 streamed over chunks (the last one partly padding) against a dense float64
-    evaluation of Eq. 9 and the subset-of-regressors solve."""
+    evaluation of Eq. 9 and the subset-of-regressors solve; with ``next_piece`` the next states'
+    preferences are read from the next rows where they are the next rows' states (5-step
+    trajectories: 13 trajectory ends and the last row in a chunk of 64, so a piece of 8 takes
+    two trips of the loop and one of ``next_state_piece(64, 5) = 16``, one)."""
     from conftest import jit_grow, np_product_gram
 
     from kdpp_jax.dictionary import empty_dictionary
@@ -205,6 +259,9 @@ def test_dpp_normal_equations_match_dense_reference(x64, rng):
     n, cap = 90, 128
     obs = rng.uniform(-1, 1, size=(n, 2))
     nxt = obs + rng.normal(scale=0.1, size=(n, 2))
+    if layout == "trajectories":  # as the rollouts store them: s'_j is s_{j+1} within one
+        within = np.arange(n - 1) % 5 != 4
+        nxt[:-1][within] = obs[1:][within]
     act = rng.integers(0, 3, size=n)
     rew = rng.normal(size=n)
     d, _ = jit_grow(empty_dictionary(64, 2, 1, jnp.float64), obs, codes[act], jnp.ones(n, bool),
@@ -215,7 +272,8 @@ def test_dpp_normal_equations_match_dense_reference(x64, rng):
     store = empty_store(cap, 2, jnp.float64)._replace(
         obs=jnp.asarray(pad(obs)), next_obs=jnp.asarray(pad(nxt)), action=jnp.asarray(pad(act), jnp.int32),
         reward=jnp.asarray(pad(rew)), count=jnp.int32(n))
-    eqs, finite, sq = dpp_normal_equations(d, alpha, store, jnp.asarray(codes), params, gamma, eta, 64)
+    eqs, finite, sq = dpp_normal_equations(d, alpha, store, jnp.asarray(codes), params, gamma, eta,
+                                           64, next_piece=next_piece)
     got, _ = solve_dual_weights(d.chol, eqs, sigma)
 
     ds, da, a_m = np.asarray(d.states[:m]), np.asarray(d.actions[:m]), np.asarray(alpha[:m])

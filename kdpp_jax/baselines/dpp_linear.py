@@ -75,7 +75,15 @@ from kdpp_jax.rollout import (
     rollout,
     softmax_policy,
 )
-from kdpp_jax.samples import SampleStore, append_samples, empty_store, leading_samples
+from kdpp_jax.samples import (
+    SampleStore,
+    append_samples,
+    empty_store,
+    filled_chunks,
+    leading_samples,
+    next_state_values,
+    store_chunk,
+)
 
 
 class DualState(NamedTuple):
@@ -94,24 +102,6 @@ class DualState(NamedTuple):
 
 # ---------------------------------------------------------------------------------------------
 # Pieces shared by every baseline learner
-
-
-def store_chunk(store: SampleStore, i, chunk_size: int):
-    """Rows ``[i * chunk, (i + 1) * chunk)`` of the store: ``(obs, action, reward, next_obs,
-    valid)``, each with leading dimension ``chunk_size``; ``valid`` marks stored rows."""
-
-    def sl(x):
-        return jax.lax.dynamic_slice_in_dim(x, i * chunk_size, chunk_size, axis=0)
-
-    valid = i * chunk_size + jnp.arange(chunk_size) < store.count
-    return sl(store.obs), sl(store.action), sl(store.reward), sl(store.next_obs), valid
-
-
-def filled_chunks(store: SampleStore, chunk_size: int) -> jax.Array:
-    """Number of chunks that hold samples, ``ceil(count / chunk)``; checks the capacity."""
-    if store.capacity % chunk_size:
-        raise ValueError(f"store capacity {store.capacity} is not a multiple of chunk {chunk_size}")
-    return (store.count + chunk_size - 1) // chunk_size
 
 
 def collect_samples(env, preferences_fn: Callable, key, iteration, eta_explore,
@@ -183,32 +173,13 @@ def iteration_metrics(env, state, new_state, good, tr, test, test_metrics, final
 
 def next_state_preferences(store: SampleStore, psi_s, w, state_kernel: Callable,
                            chunk_size: int, precision=HIGHEST) -> jax.Array:
-    """``Psi(s'_n, .)`` for every stored sample, ``(N, |A|)``, from ``psi_s = Psi(s_n, .)``.
-
-    A stored sample's next state is, bit for bit, the state of the sample after it in the store
-    for every step of a trajectory but its last (the rollouts append trajectory by trajectory),
-    so its preferences are ``psi_s``'s next row; only the rest (about one sample in J) are
-    evaluated, ``chunk_size`` at a time, gathered to the front. Exact in any layout: a store
-    without that order has every row evaluated. Rows at and past the count are 0."""
-    valid = store.mask
-    same = jnp.all(store.next_obs[:-1] == store.obs[1:], axis=1) & valid[1:]
-    follows = jnp.concatenate([same, jnp.zeros((1,), bool)])
-    shifted = jnp.concatenate([psi_s[1:], jnp.zeros_like(psi_s[:1])])
-    out = jnp.where(follows[:, None], shifted, 0.0)
-    rest = valid & ~follows
-    order = jnp.argsort(~rest, stable=True)  # the rows to evaluate first: a permutation
-    num_rest = jnp.sum(rest, dtype=jnp.int32)
-
-    def body(carry):
-        i, out = carry
-        idx = jax.lax.dynamic_slice_in_dim(order, i * chunk_size, chunk_size)
-        live = i * chunk_size + jnp.arange(chunk_size) < num_rest
-        vals = dual_preferences(state_kernel, store.next_obs[idx], w, precision)
-        return i + 1, out.at[idx].set(jnp.where(live[:, None], vals, out[idx]))
-
-    _, out = jax.lax.while_loop(lambda c: c[0] * chunk_size < num_rest, body,
-                                (jnp.zeros((), jnp.int32), out))
-    return out
+    """``Psi(s'_n, .)`` for every stored sample, ``(N, |A|)``, from ``psi_s = Psi(s_n, .)``:
+    a stored sample's next state is the next row's state but at a trajectory's last step, so
+    only those rows (about one in J) are evaluated, ``chunk_size`` at a time
+    (:func:`kdpp_jax.samples.next_state_values`; exact in any layout). Rows at and past the count
+    are 0."""
+    return next_state_values(store.obs, store.next_obs, store.mask, psi_s,
+                             lambda s: dual_preferences(state_kernel, s, w, precision), chunk_size)
 
 
 def stored_targets(store: SampleStore, psi_s, w, state_kernel: Callable, gamma, eta,

@@ -66,12 +66,10 @@ from kdpp_jax.baselines.dpp_linear import (
     DualGridLearner,
     DualState,
     collect_samples,
-    filled_chunks,
     fit_on_leading_block,
     iteration_metrics,
     keep_state_on_fault,
     samples_finite,
-    store_chunk,
 )
 from kdpp_jax.baselines.features import dual_action_weights, dual_preferences
 from kdpp_jax.blocks import dictionary_block_sizes, on_leading_block
@@ -87,7 +85,13 @@ from kdpp_jax.learner import Hyperparameters, LearnerConfig
 from kdpp_jax.platform import batched_lapack_can_deadlock
 from kdpp_jax.preferences import action_weights, preferences_from_weights
 from kdpp_jax.rollout import greedy_test_rollout
-from kdpp_jax.samples import SampleStore, append_samples, empty_store
+from kdpp_jax.samples import (
+    SampleStore,
+    append_samples,
+    empty_store,
+    filled_chunks,
+    store_chunk,
+)
 
 # ---------------------------------------------------------------------------------------------
 # Dual LSTD-Q (LSPI on the grid features)
