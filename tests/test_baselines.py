@@ -565,6 +565,36 @@ def test_klspi_on_the_leading_slots_equals_the_whole_dictionary(x64, rng):
     np.testing.assert_allclose(sums2, sums, rtol=1e-9)
 
 
+def test_klspi_greedy_policy_from_action_weights_equals_the_policy_function(x64, rng):
+    """The greedy policy given as action weights (its preferences read from the chunk's own
+    next-state kernel) builds the equations the same policy as a function of the states does."""
+    from kdpp_jax.baselines.lspi import kernel_greedy_actions
+    from kdpp_jax.preferences import action_weights
+
+    params, gamma = KernelParams(1.5, 3.0), 0.9
+    codes = jnp.asarray(PRODUCT_CODES)
+    obs, nxt = rng.uniform(-1, 1, size=(40, 2)), rng.uniform(-1, 1, size=(40, 2))
+    store = padded_store(obs, rng.integers(0, 9, 40), rng.normal(size=40), nxt, 48)
+
+    @jax.jit
+    def both(store, w):
+        d, _ = jit_grow(empty_dictionary(40, 2, 2, jnp.float64), store.obs[:40],
+                        codes[store.action[:40]], jnp.ones(40, bool), params, 1e-3, 1e-9)
+        w = jnp.where(d.mask, w, 0.0)
+        aw = action_weights(d, w, codes, params)
+        fn = kernel_greedy_actions(d, w, codes, params)
+        greedy = fn(store.next_obs[:40])
+        return ([klspi_normal_equations(d, store, codes, params, pol, gamma, 16,
+                                        whiten_each_chunk=each)[0]
+                 for pol in (aw, fn) for each in (False, True)], greedy)
+
+    eqs, greedy = both(store, jnp.asarray(rng.normal(size=40)))
+    assert len(np.unique(np.asarray(greedy))) > 1  # the policy does vary with the state
+    for a, b in ((eqs[0], eqs[2]), (eqs[1], eqs[3])):
+        np.testing.assert_allclose(a.gram, b.gram, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(a.rhs, b.rhs, rtol=1e-12, atol=1e-12)
+
+
 def test_klspi_normal_equations_both_orders_match_a_numpy_reference(x64, rng):
     """Whitening once at the end (float64's order) and whitening each chunk give the same
     P (P - gamma P'_pi)^T and P r as numpy on the explicit kernel matrices, over several chunks

@@ -75,15 +75,15 @@ from kdpp_jax.baselines.features import dual_action_weights, dual_preferences
 from kdpp_jax.blocks import dictionary_block_sizes, on_leading_block
 from kdpp_jax.dictionary import (
     Dictionary,
-    dictionary_kernel,
     empty_dictionary,
     grow_dictionary,
     leading_slots,
 )
-from kdpp_jax.kernels import HIGHEST, KernelParams
+from kdpp_jax.gram import masked_action_gram
+from kdpp_jax.kernels import HIGHEST, KernelParams, state_gram
 from kdpp_jax.learner import Hyperparameters, LearnerConfig
 from kdpp_jax.platform import batched_lapack_can_deadlock
-from kdpp_jax.preferences import action_weights, preferences_from_weights
+from kdpp_jax.preferences import ActionWeights, action_weights, preferences_from_weights
 from kdpp_jax.rollout import greedy_test_rollout
 from kdpp_jax.samples import (
     SampleStore,
@@ -273,8 +273,8 @@ def kernel_greedy_actions(d: Dictionary, w, action_codes, params: KernelParams,
 
 
 def klspi_normal_equations(d: Dictionary, store: SampleStore, action_codes, params: KernelParams,
-                           next_action_fn: Callable, gamma, chunk_size: int, precision=HIGHEST,
-                           whiten_each_chunk: bool | None = None):
+                           policy: Callable | ActionWeights, gamma, chunk_size: int,
+                           precision=HIGHEST, whiten_each_chunk: bool | None = None):
     """Whitened LSTD-Q equations ``P (P - gamma P'_pi)^T`` and ``P r``, accumulated over the chunks
     of the store that hold samples.
 
@@ -287,11 +287,20 @@ def klspi_normal_equations(d: Dictionary, store: SampleStore, action_codes, para
     chunk (``True``), as KDPP's float32 path does. ``None`` (default) picks by the dictionary's
     dtype.
 
+    Each chunk's kernel is built as ``(C, chunk)``, the dictionary along the rows: the product is
+    then ``A B^T`` of two row-major ``(C, chunk)`` blocks, which XLA's CPU matmul runs about 2.4x
+    faster than ``A^T B`` of the ``(chunk, C)`` blocks (4096 x 2048 float64, the 2-core Xeon); the
+    action factor is gathered from the ``(C, |A|)`` table of ``k_a`` against the dictionary, and
+    the greedy policy (``policy`` given as :class:`ActionWeights`) reads its preferences from the
+    next states' kernel the chunk builds anyway (docs/performance.md, "KLSPI's system build").
+
     Args:
       d: the dictionary (its factor ``chol`` is L of K_MM, identity on padding).
       store: the padded sample store (capacity a multiple of ``chunk_size``).
       action_codes: ``(|A|, da)``; params: KDPP's kernel length scales.
-      next_action_fn: ``states (n, ds) -> (n,)`` int32, the policy pi evaluated.
+      policy: the policy pi evaluated: :class:`ActionWeights` ``aw`` for the greedy policy of
+        ``Q(s, .) = aw k_s(s)`` (:func:`kdpp_jax.preferences.action_weights`), or any
+        ``states (n, ds) -> (n,)`` int32.
       whiten_each_chunk: the order above; ``None``: ``True`` unless the dictionary is float64.
     Returns:
       :class:`LstdEquations` and whether every entry is finite.
@@ -303,16 +312,21 @@ def klspi_normal_equations(d: Dictionary, store: SampleStore, action_codes, para
     # each chunk's (C, c) factors: P and P'_pi, or K_MN and K'_pi to be whitened at the end
     to_basis = ((lambda k: solve_triangular(d.chol, k, lower=True)) if whiten_each_chunk
                 else (lambda k: k))
+    ka = masked_action_gram(d, action_codes, params, precision).T  # (C, A), 0 on padding
 
     def body(carry):
         i, gram, rhs = carry
         obs, act, rew, nxt, valid = store_chunk(store, i, chunk_size)
-        pi_next = next_action_fn(nxt)
-        k = jnp.where(valid[:, None], dictionary_kernel(d, obs, action_codes[act], params,
-                                                        precision), 0.0)  # (c, C)
-        k_next = jnp.where(valid[:, None], dictionary_kernel(d, nxt, action_codes[pi_next], params,
-                                                             precision), 0.0)
-        p, p_next = to_basis(k.T), to_basis(k_next.T)  # (C, c)
+        ks_next = state_gram(d.states, nxt, params, precision)  # (C, c)
+        if isinstance(policy, ActionWeights):
+            q_next = jnp.matmul(policy.weights, ks_next, precision=precision)  # (A, c)
+            pi_next = jnp.argmax(q_next, axis=0).astype(jnp.int32)
+        else:
+            pi_next = policy(nxt)
+        k = jnp.where(valid[None, :], state_gram(d.states, obs, params, precision) * ka[:, act],
+                      0.0)  # (C, c) k(x~_m, [s_n, a_n])
+        k_next = jnp.where(valid[None, :], ks_next * ka[:, pi_next], 0.0)
+        p, p_next = to_basis(k), to_basis(k_next)  # (C, c)
         gram = gram + jnp.matmul(p, (p - gamma * p_next).T, precision=precision)
         rhs = rhs + jnp.matmul(p, jnp.where(valid, rew, 0.0), precision=precision)
         return i + 1, gram, rhs
@@ -342,9 +356,9 @@ def klspi_policy_iteration(d: Dictionary, w, store: SampleStore, action_codes, p
 
     def one_round(_, carry):
         w, ok, system_ok = carry
-        pi = kernel_greedy_actions(d, w, action_codes, params, precision)
-        eqs, finite = klspi_normal_equations(d, store, action_codes, params, pi, gamma, chunk_size,
-                                             precision)
+        greedy = action_weights(d, w, action_codes, params, precision)  # pi = greedy of Q_w
+        eqs, finite = klspi_normal_equations(d, store, action_codes, params, greedy, gamma,
+                                             chunk_size, precision)
         new_w = solve_klspi_weights(d.chol, eqs, ridge)
         good = finite & jnp.all(jnp.isfinite(new_w))
         return jnp.where(good, new_w, w), ok & jnp.all(jnp.isfinite(new_w)), system_ok & finite
