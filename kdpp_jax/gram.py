@@ -97,23 +97,27 @@ def gram_extension_terms(d: Dictionary, start, store: SampleStore, action_codes,
     new points' rows of P (module docstring). Sums over samples, so a sharded store adds them
     over devices."""
     idx, valid, b, dd = new_point_rows(d, start, block)
-    # (C, block) = L^-T B^T, 0 from start
-    v = lower_solve(d.chol, b.T, precision, solve, transpose=True)
-    ka = masked_action_gram(d, action_codes, params, precision)
+    # (block, C) = (L^-T B^T)^T, 0 from start
+    vt = lower_solve(d.chol, b.T, precision, solve, transpose=True).T
+    ka = masked_action_gram(d, action_codes, params, precision).T  # (C, A)
     old = jnp.arange(d.capacity) < start
 
+    # Each chunk's kernel is made as (C, n), the dictionary along the rows, so that every product
+    # below is A B or A B^T of row-major blocks: XLA's CPU matmul runs A^T B of the (n, C) blocks
+    # about 1.8x slower (docs/performance.md, "KLSPI's system build").
     def fn(carry, i):
         y, zz = carry
         obs, act, _, _, ok = store_chunk(store, i, chunk_size)
-        knm = sample_kernel(d, ka, obs, act, ok, params, precision)
-        k_old = jnp.where(old[None, :], knm, 0.0)
-        k_new = jnp.where(valid[None, :], jnp.take(knm, idx, axis=1, mode="fill", fill_value=0.0),
+        kmn = jnp.where(ok[None, :], state_gram(d.states, obs, params, precision) * ka[:, act],
+                        0.0)  # (C, n) k(x~_m, x_n), 0 on padded slots (ka) and rows (ok)
+        k_old = jnp.where(old[:, None], kmn, 0.0)
+        k_new = jnp.where(valid[:, None], jnp.take(kmn, idx, axis=0, mode="fill", fill_value=0.0),
                           0.0)
-        xt = k_new - jnp.matmul(k_old, v, precision=precision)  # (n, block) = X^T
+        x = k_new - jnp.matmul(vt, k_old, precision=precision)  # (block, n) = X
         # Z Z^T from Z itself (not D^-1 X X^T D^-T): a Gram of one computed factor stays PSD
-        zt = solve_triangular(dd, xt.T, lower=True).T  # (n, block) = Z^T
-        return (y + jnp.matmul(k_old.T, zt, precision=precision),
-                zz + jnp.matmul(zt.T, zt, precision=precision))
+        z = solve_triangular(dd, x, lower=True)  # (block, n) = Z
+        return (y + jnp.matmul(k_old, z.T, precision=precision),
+                zz + jnp.matmul(z, z.T, precision=precision))
 
     dtype = d.chol.dtype
     init = (jnp.zeros((d.capacity, block), dtype), jnp.zeros((block, block), dtype))
