@@ -103,8 +103,9 @@ def gram_extension_terms(d: Dictionary, start, store: SampleStore, action_codes,
     old = jnp.arange(d.capacity) < start
 
     # Each chunk's kernel is made as (C, n), the dictionary along the rows, so that every product
-    # below is A B or A B^T of row-major blocks: XLA's CPU matmul runs A^T B of the (n, C) blocks
-    # about 1.8x slower (docs/performance.md, "KLSPI's system build").
+    # below is A B or A B^T of row-major blocks: XLA's CPU matmul ran A^T B of the (n, C) blocks
+    # 1.7-1.8x slower at these shapes (n 2048, C 4096, 128 new points; docs/performance.md,
+    # "KLSPI's system build").
     def fn(carry, i):
         y, zz = carry
         obs, act, _, _, ok = store_chunk(store, i, chunk_size)

@@ -205,7 +205,8 @@ def dpp_targets(
     ``next_piece``: with it, ``Psi(s', .)`` is read from the next row where the next state is the
     next row's state and only the rest are evaluated, ``next_piece`` rows at a time (for a store
     of J-step trajectories, ``kdpp_jax.samples.next_state_piece(chunk_size, J)`` rows hold a
-    chunk's rest); without it every next state is evaluated. The same targets either way."""
+    chunk's rest); without it every next state is evaluated. The same targets either way, up to
+    the rounding of matmuls of different sizes (1.7e-15 relative at ``arm10``, float64)."""
     return _fold_targets(d, alpha, store, action_codes, params, gamma, eta, chunk_size, precision,
                          lambda u, y, knm: u + jnp.matmul(y, knm, precision=precision),
                          jnp.zeros((d.capacity,), alpha.dtype), next_piece)

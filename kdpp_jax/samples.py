@@ -109,7 +109,7 @@ def next_state_values(obs, next_obs, valid, values_s, evaluate, piece: int) -> j
     a time in a while loop: exact in any layout (a store without that order has every row
     evaluated, just more slowly). Rows not ``valid`` are 0."""
     rows = obs.shape[0]
-    same = jnp.all(next_obs[:-1] == obs[1:], axis=1) & valid[1:]
+    same = jnp.all(next_obs[:-1] == obs[1:], axis=1) & valid[:-1] & valid[1:]
     follows = jnp.concatenate([same, jnp.zeros((1,), bool)])
     shifted = jnp.concatenate([values_s[1:], jnp.zeros_like(values_s[:1])])
     out = jnp.where(follows.reshape((-1,) + (1,) * (values_s.ndim - 1)), shifted, 0.0)

@@ -1,3 +1,4 @@
+import contextlib
 import functools
 import pathlib
 
@@ -5,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import enable_x64
 
 from envs.arm import PlanarArm, end_effector
 from kdpp_jax.blocks import leading_block_sizes
@@ -218,6 +220,33 @@ def test_next_state_values_read_the_next_row_and_evaluate_the_rest(rng, layout):
         else:
             assert len(evaluated) == -(-n // piece)
     assert next_state_piece(rows, steps) == 16 and next_state_piece(2048, 50) == 48
+    # a row out of the mask is 0, and the row before it is evaluated, not read from it
+    hole = valid.copy()
+    hole[10] = False
+    got = jax.jit(lambda o, x, v: next_state_values(o, x, v, f(o), f, 4))(obs, nxt, hole)
+    want = np.where(hole[:, None], np.asarray(f(jnp.asarray(nxt))), 0.0)
+    np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_the_learner_reads_next_states_from_the_next_rows(monkeypatch, dtype):
+    """Both target passes (float64's kept system, float32's normal equations) go through
+    next_state_values with the learner's piece: traced, not compiled."""
+    import kdpp_jax.learner as learner_module
+
+    pieces = []
+    original = learner_module.next_state_values
+
+    def spy(*args):
+        pieces.append(args[-1])
+        return original(*args)
+
+    monkeypatch.setattr(learner_module, "next_state_values", spy)
+    with enable_x64() if dtype == jnp.float64 else contextlib.nullcontext():
+        learner = make_learner(PlanarArm(2), LearnerConfig(**SMALL), dtype=dtype)
+        assert learner.next_piece == next_state_piece(64, 15) == 8
+        jax.eval_shape(learner.iteration, learner.init(), jax.random.PRNGKey(0))
+    assert pieces and set(pieces) == {8}
 
 
 @pytest.mark.parametrize("rows,steps", [(64, 5), (2048, 50), (100, 100), (7, 3), (8, 1)])
@@ -245,8 +274,8 @@ def test_dpp_normal_equations_match_dense_reference(x64, rng, layout, next_piece
     """Lines 16-20 streamed over chunks (the last one partly padding) against a dense float64
     evaluation of Eq. 9 and the subset-of-regressors solve; with ``next_piece`` the next states'
     preferences are read from the next rows where they are the next rows' states (5-step
-    trajectories: 13 trajectory ends and the last row in a chunk of 64, so a piece of 8 takes
-    two trips of the loop and one of ``next_state_piece(64, 5) = 16``, one)."""
+    trajectories: 12 trajectory ends and the last row, 13 rows, in the first chunk of 64, so a
+    piece of 8 takes two trips of the loop and one of ``next_state_piece(64, 5) = 16``, one)."""
     from conftest import jit_grow, np_product_gram
 
     from kdpp_jax.dictionary import empty_dictionary

@@ -266,7 +266,9 @@ class KlspiState(NamedTuple):
 
 def kernel_greedy_actions(d: Dictionary, w, action_codes, params: KernelParams,
                           precision=HIGHEST) -> Callable:
-    """``states (n, ds) -> (n,)`` int32, the greedy policy of ``Q(x) = k_M(x)^T w``."""
+    """``states (n, ds) -> (n,)`` int32, the greedy policy of ``Q(x) = k_M(x)^T w``, as a function
+    of the states (the learner passes the policy to :func:`klspi_normal_equations` as action
+    weights instead; this is its reference in the tests)."""
     aw = action_weights(d, w, action_codes, params, precision)
     return lambda s: jnp.argmax(preferences_from_weights(s, d, aw, params, precision),
                                 axis=-1).astype(jnp.int32)
@@ -288,7 +290,7 @@ def klspi_normal_equations(d: Dictionary, store: SampleStore, action_codes, para
     dtype.
 
     Each chunk's kernel is built as ``(C, chunk)``, the dictionary along the rows: the product is
-    then ``A B^T`` of two row-major ``(C, chunk)`` blocks, which XLA's CPU matmul runs about 2.4x
+    then ``A B^T`` of two row-major ``(C, chunk)`` blocks, which XLA's CPU matmul ran 1.9-2.5x
     faster than ``A^T B`` of the ``(chunk, C)`` blocks (4096 x 2048 float64, the 2-core Xeon); the
     action factor is gathered from the ``(C, |A|)`` table of ``k_a`` against the dictionary, and
     the greedy policy (``policy`` given as :class:`ActionWeights`) reads its preferences from the
