@@ -52,6 +52,15 @@ def sample_kernel(d: Dictionary, ka, obs, action, valid, params: KernelParams, p
     return jnp.where(valid[:, None], ks * ka[action], 0.0)
 
 
+def sample_kernel_columns(d: Dictionary, ka_t, obs, action, valid, params: KernelParams,
+                          precision=HIGHEST):
+    """:func:`sample_kernel` built as its transpose, ``(C, n)``, the dictionary along the rows
+    (``ka_t`` the ``(C, A)`` transpose of :func:`masked_action_gram`): the orientation in which
+    XLA's CPU matmul multiplies chunks fast (docs/performance.md, "KLSPI's system build")."""
+    ks = state_gram(d.states, obs, params, precision)
+    return jnp.where(valid[None, :], ks * ka_t[:, action], 0.0)
+
+
 def fold_chunks(store: SampleStore, chunk_size: int, fn, init):
     """``carry = fn(carry, i)`` over the chunks that hold samples (a while loop over
     ``ceil(count / chunk)`` of them), memory O(chunk x C)."""
@@ -109,8 +118,7 @@ def gram_extension_terms(d: Dictionary, start, store: SampleStore, action_codes,
     def fn(carry, i):
         y, zz = carry
         obs, act, _, _, ok = store_chunk(store, i, chunk_size)
-        kmn = jnp.where(ok[None, :], state_gram(d.states, obs, params, precision) * ka[:, act],
-                        0.0)  # (C, n) k(x~_m, x_n), 0 on padded slots (ka) and rows (ok)
+        kmn = sample_kernel_columns(d, ka, obs, act, ok, params, precision)  # (C, n)
         k_old = jnp.where(old[:, None], kmn, 0.0)
         k_new = jnp.where(valid[:, None], jnp.take(kmn, idx, axis=0, mode="fill", fill_value=0.0),
                           0.0)

@@ -79,7 +79,7 @@ from kdpp_jax.dictionary import (
     grow_dictionary,
     leading_slots,
 )
-from kdpp_jax.gram import masked_action_gram
+from kdpp_jax.gram import masked_action_gram, sample_kernel_columns
 from kdpp_jax.kernels import HIGHEST, KernelParams, state_gram
 from kdpp_jax.learner import Hyperparameters, LearnerConfig
 from kdpp_jax.platform import batched_lapack_can_deadlock
@@ -325,8 +325,7 @@ def klspi_normal_equations(d: Dictionary, store: SampleStore, action_codes, para
             pi_next = jnp.argmax(q_next, axis=0).astype(jnp.int32)
         else:
             pi_next = policy(nxt)
-        k = jnp.where(valid[None, :], state_gram(d.states, obs, params, precision) * ka[:, act],
-                      0.0)  # (C, c) k(x~_m, [s_n, a_n])
+        k = sample_kernel_columns(d, ka, obs, act, valid, params, precision)  # (C, c)
         k_next = jnp.where(valid[None, :], ks_next * ka[:, pi_next], 0.0)
         p, p_next = to_basis(k), to_basis(k_next)  # (C, c)
         gram = gram + jnp.matmul(p, (p - gamma * p_next).T, precision=precision)
