@@ -76,6 +76,11 @@ class AlgoConfig:
     #: "grid" (RBFs on the action codes), "onehot" (one indicator per action), "auto": grid for the
     #: product action set, one-hot otherwise (:mod:`kdpp_jax.baselines.features`)
     action_features: str = "auto"
+    #: DPP/LSPI: "peak" (the paper's RBFs, each peaking at 1, so k(x, x) ~ 1.77^d) or "unit"
+    #: (each dimension's RBFs scaled so k = 1 at the grid's centre, KDPP's kernel scale): with
+    #: "peak" a ridge of 1e-4 falls below float64 rounding of K from about 40 state dimensions
+    #: (:mod:`kdpp_jax.baselines.features`, "Feature scale")
+    feature_scale: str = "peak"
     #: LSPI/KLSPI: rounds of (greedy policy, LSTD-Q) on the stored samples per iteration
     policy_iterations: int = 1
     #: LSPI/KLSPI: the LSTD-Q regulariser lambda
@@ -242,6 +247,7 @@ def _check_range(cfg: Config) -> None:
     need(2 <= a.action_centers <= 1000, "algo.action_centers", "must lie in [2, 1000]")
     need(a.action_features in ("auto", "grid", "onehot"), "algo.action_features",
          "must be 'auto', 'grid' or 'onehot'")
+    need(a.feature_scale in ("peak", "unit"), "algo.feature_scale", "must be 'peak' or 'unit'")
     need(1 <= a.policy_iterations <= 1000, "algo.policy_iterations", "must lie in [1, 1000]")
     need(a.ridge > 0.0, "algo.ridge", "must be > 0")
     need(a.max_dual_gb > 0.0, "algo.max_dual_gb", "must be > 0")

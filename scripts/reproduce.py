@@ -299,6 +299,15 @@ def iteration_wall_times(run_dir: Path, seeds_in_turn: bool = False) -> list[flo
     return [walls[t] for t in sorted(walls)]
 
 
+def seed_iterations(run_dir: Path) -> int | None:
+    """How many (seed, iteration) rows metrics.jsonl holds (None without the file)."""
+    try:
+        lines = (run_dir / "metrics.jsonl").read_text().splitlines()
+    except OSError:
+        return None
+    return sum(1 for line in lines if line.strip())
+
+
 def summary_numbers(summary: dict, run_dir: Path) -> dict:
     """The table's numbers from one summary.json (and the per-iteration times of metrics.jsonl)."""
     its = [s for s in summary.get("iterations_to_success") or [] if s is not None]
@@ -325,6 +334,9 @@ def summary_numbers(summary: dict, run_dir: Path) -> dict:
         "wall_s": summary.get("wall_s"),
         "s_per_iteration": summary.get("wall_s_per_iteration"),
         "s_per_iteration_median": float(np.median(walls)) if walls else None,
+        # seed-iterations whose targets or solve were not finite (each kept its previous state)
+        "numerical_faults": len(summary.get("numerical_faults") or []),
+        "seed_iterations": seed_iterations(run_dir),
     }
 
 
@@ -416,8 +428,12 @@ def table_cells(row: dict) -> list[str]:
     its = "-" if row["iterations_mean"] is None else (
         f"{row['iterations_mean']:.1f} ({row['iterations_min']}-{row['iterations_max']})")
     time_cell = f"{_g(row['s_per_iteration_median'])} ({_g(row['s_per_iteration'])})"
-    return head + [f"{row['successes']}/{row['seeds']}", its, _g(row["final_reward_median"]),
-                   features_cell(row), time_cell] + tail
+    success = f"{row['successes']}/{row['seeds']}"
+    if row.get("numerical_faults"):  # a fault kept the previous state: say how often
+        success += (f" ({row['numerical_faults']} of {row.get('seed_iterations') or '?'} "
+                    "seed-iterations kept their state: non-finite solve or targets)")
+    return head + [success, its, _g(row["final_reward_median"]), features_cell(row),
+                   time_cell] + tail
 
 
 TABLE_HEADER = ("algorithm", "success", "iterations to success, mean (min-max)",

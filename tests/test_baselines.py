@@ -3,6 +3,7 @@ LSTD-Q solves against their primal forms, LSPI and KLSPI against exact Q^pi and 
 and the learners end to end (KDPP's interface, its t = 0 samples, ``kdpp-train``)."""
 
 import json
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -35,18 +36,23 @@ from kdpp_jax.baselines.features import (
     dual_action_weights,
     dual_preferences,
     explicit_grid_features,
+    grid_center_diagonal,
     grid_gram,
     rbf_grid,
+    ridge_resolution,
     state_rbf_grid,
     store_state_kernel,
 )
 from kdpp_jax.baselines.lspi import (
+    dual_bellman_residual,
     dual_greedy_actions,
+    kernel_bellman_residual,
     klspi_normal_equations,
     klspi_policy_iteration,
     lspi_dual_policy_iteration,
     lstdq_dual_solve,
     lstdq_dual_system,
+    relative_residual,
     solve_klspi_weights,
 )
 from kdpp_jax.blocks import leading_block_sizes
@@ -127,6 +133,79 @@ def test_factorised_grid_kernel_equals_explicit_features(x64, rng, mode):
     assert count == phi1.shape[1] == (81 if mode == "grid" else 9 * 5)
     if mode == "onehot":
         np.testing.assert_array_equal(table, np.eye(5))
+
+
+def test_unit_feature_scale_sets_the_centre_diagonal_to_one(x64, rng):
+    """``feature_scale = "unit"``: each dimension's bumps times 1/sqrt(g(m, m)) at its midpoint m
+    (3 centres over [-1, 1], h = 1: g(0, 0) = 1 + 2/e), so k = 1 at the grid's centre; the
+    kernel is the peak grid's over a constant, and the explicit features agree with it."""
+    peak = rbf_grid(-1.0, 1.0, 2, 3, jnp.float64)
+    unit = rbf_grid(-1.0, 1.0, 2, 3, jnp.float64, "unit")
+    np.testing.assert_allclose(unit.scale, [(1 + 2 / np.e) ** -0.5] * 2, rtol=1e-14)
+    assert peak.scale is None and np.isclose(grid_center_diagonal(peak), (1 + 2 / np.e) ** 2)
+    x = jnp.asarray(rng.uniform(-1, 1, size=(6, 2)))
+    centre = jnp.zeros((1, 2))
+    assert np.isclose(float(grid_gram(centre, centre, unit)[0, 0]), 1.0, rtol=1e-14)
+    assert np.isclose(grid_center_diagonal(unit), 1.0, rtol=1e-14)
+    np.testing.assert_allclose(grid_gram(x, x, unit) * grid_center_diagonal(peak),
+                               grid_gram(x, x, peak), rtol=1e-13)
+    phi = explicit_grid_features(x, np.zeros(6, int), unit, np.zeros((1, 1)), "onehot")
+    np.testing.assert_allclose(phi @ phi.T, grid_gram(x, x, unit), rtol=1e-12)
+    with pytest.raises(ValueError, match="feature_scale"):
+        rbf_grid(-1.0, 1.0, 2, 3, jnp.float64, "max")
+
+
+def test_peak_features_make_the_ridge_vanish_at_high_dimension(x64, rng):
+    """The reason for "unit": at 102 grid dimensions (the 100-DOF arm's observation) k(x, x) is
+    ~1e25 with the paper's bumps, and with repeated samples chol(K + 1e-4 I) fails in float64;
+    with the unit scale it succeeds. The learners warn when the ridge is below 1000 eps of the
+    centre diagonal: at 40 joints with "peak", not with "unit" or at 10 joints."""
+    d = 102
+    x = rng.uniform(-0.3, 0.3, size=(40, d))
+    x = jnp.asarray(np.concatenate([x, x]))  # every sample twice
+    for scale, ok in (("peak", False), ("unit", True)):
+        grid = rbf_grid(-np.pi / 2, np.pi / 2, d, 9, jnp.float64, scale)
+        k = grid_gram(x, x, grid)
+        chol = jnp.linalg.cholesky(k + 1e-4 * jnp.eye(80))
+        assert bool(jnp.all(jnp.isfinite(chol))) == ok, scale
+    assert ridge_resolution(1e-4, 2.3e10, jnp.float64) is not None
+    assert ridge_resolution(1e-4, 2.5e5, jnp.float64) is None
+    cfg = LearnerConfig(**TINY_KDPP)
+    with pytest.warns(RuntimeWarning, match="feature_scale = 'unit'"):
+        DppLinearLearner(PlanarArm(40), cfg, AlgoConfig(name="dpp"), dtype=jnp.float64)
+    with pytest.warns(RuntimeWarning, match="the ridge 0.0001 is"):
+        LspiLearner(PlanarArm(40), cfg, AlgoConfig(), dtype=jnp.float64)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        unit = DppLinearLearner(PlanarArm(40), cfg, AlgoConfig(feature_scale="unit"),
+                                dtype=jnp.float64)
+        DppLinearLearner(PlanarArm(10), cfg, AlgoConfig(), dtype=jnp.float64)
+    assert np.isclose(unit.center_diagonal, 1.0)
+
+
+def test_unit_features_are_the_peak_features_with_a_rescaled_ridge(x64):
+    """A constant feature scale is a ridge rescaled: DPP with "unit" features and sigma runs the
+    iterations of "peak" features with sigma^2 times the centre diagonal D (weights / D, the
+    same preferences, samples and metrics up to rounding)."""
+    runs = {}
+    for scale in ("peak", "unit"):
+        probe = DppLinearLearner(PlanarArm(2), LearnerConfig(**TINY_KDPP),
+                                 AlgoConfig(feature_scale="peak"), dtype=jnp.float64)
+        sigma = 0.05 * (np.sqrt(probe.center_diagonal) if scale == "peak" else 1.0)
+        cfg = LearnerConfig(**dict(TINY_KDPP, max_iterations=3, sigma=float(sigma)))
+        learner = DppLinearLearner(PlanarArm(2), cfg, AlgoConfig(feature_scale=scale),
+                                   dtype=jnp.float64)
+        step, state, out = jax.jit(learner.iteration), learner.init(), []
+        for t in range(3):
+            state, m = step(state, train_keys(1, t)[0])
+            out.append((state.weights, m))
+        runs[scale] = probe.center_diagonal, out
+    (d, peak), (_, unit) = runs["peak"], runs["unit"]
+    assert d > 2.0  # (1.77^2 at the 2-joint arm): the two runs' kernels really differ
+    for (w0, m0), (w1, m1) in zip(peak, unit, strict=True):
+        np.testing.assert_allclose(w0 * d, w1, rtol=1e-7, atol=1e-9 * np.abs(w1).max())
+        for key in ("test_return", "target_rms", "fit_residual", "samples", "final_reward"):
+            np.testing.assert_allclose(m1[key], m0[key], rtol=1e-7, atol=1e-12)
 
 
 def test_paper_feature_counts():
@@ -543,7 +622,6 @@ def test_klspi_at_gamma_zero_is_kdpp_regression(x64, rng):
 def test_klspi_on_the_leading_slots_equals_the_whole_dictionary(x64, rng):
     """KLSPI's policy iteration and residual on a dictionary's first 32 of 64 slots (its 20
     points) equal those on all 64, whatever the seeds' batching."""
-    from kdpp_jax.baselines.lspi import kernel_bellman_residual
 
     store, _, _, _, _ = random_problem(rng, n=20, capacity=32)
     params = KernelParams(jnp.float64(0.7), jnp.float64(0.9))
@@ -673,6 +751,35 @@ def baseline_runs():
                 metrics.append(jax.device_get(m))
             out[name] = (learner, states, metrics)
     return out
+
+
+@pytest.mark.parametrize("name", ["lspi", "klspi"])
+def test_bellman_residual_from_the_next_row_equals_every_row(baseline_runs, name):
+    """LSPI's and KLSPI's fit residual reads Q(s', .) from the chunk's next row (one Q pass per
+    chunk): the sums equal evaluating Q at every next state, on the stored samples of two
+    iterations (48 in chunks of 32, 8-step trajectories; in one chunk of 64, whose 6 trajectory
+    ends take two trips of 4), and the learner's metric is that residual."""
+    learner, states, metrics = baseline_runs[name]
+    state, h = states[-1], states[-1].hyper
+    assert learner.next_piece == 8  # next_state_piece(32, 8): 4 ends and the last row, in 8s
+    with enable_x64():
+        for chunk, piece in ((32, learner.next_piece), (64, 4)):
+            if name == "lspi":
+                kernel = learner.state_kernel(state.samples)
+                sums = [dual_bellman_residual(state.samples, state.weights, kernel,
+                                              learner.action_table, h.gamma, chunk,
+                                              next_piece=p) for p in (None, piece)]
+            else:
+                sums = [kernel_bellman_residual(state.dictionary, state.weights, state.samples,
+                                                learner.action_codes, h.kernel, h.gamma, chunk,
+                                                next_piece=p) for p in (None, piece)]
+            (t0, r0), (t1, r1) = sums
+            if chunk == 32:
+                want = t0, r0
+            assert float(t0) > 0 and float(r0) > 0
+            np.testing.assert_allclose([t1, r1], [t0, r0], rtol=1e-12)
+        np.testing.assert_allclose(metrics[-1]["fit_residual"], relative_residual(*want),
+                                   rtol=1e-9)
 
 
 @pytest.mark.parametrize("name", ["dpp", "lspi", "klspi"])

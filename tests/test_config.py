@@ -59,6 +59,7 @@ def test_shipped_configs_are_valid(configs):
         ("run.cholesky='potrf'", "run.cholesky must be one of 'xla', 'blocked'"),
         ("algo.jitter_tries=-1", "algo.jitter_tries must lie in [0, 20]"),
         ("algo.incremental_factor=true", "algo.incremental_factor applies to DPP only"),
+        ("algo.feature_scale='max'", "algo.feature_scale must be 'peak' or 'unit'"),
         ("kdpp.explore_schedule='linear'", "kdpp.explore_schedule must be one of 'constant', "
                                            "'per_update'"),
         ("env.num_jonts=3", "unknown key env.num_jonts for env 'arm' (did you mean 'num_joints'?)"),

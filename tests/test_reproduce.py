@@ -199,6 +199,28 @@ def test_report_renders_baselines_and_intractable_runs(tmp_path):
     assert is_png(docs / "repro_learning_curves.png") and is_png(docs / "repro_dictionary_size.png")
 
 
+def test_report_counts_the_seed_iterations_a_fault_kept(tmp_path):
+    """A run whose solves failed says so in its success cell: the numerical faults of
+    summary.json against the seed-iterations of metrics.jsonl; a run without faults does not."""
+    pytest.importorskip("matplotlib")
+    out_root, docs = tmp_path / "runs", tmp_path / "docs"
+    base = {"seeds": 2, "success_rate": 0.0, "iterations_to_success": [None, None],
+            "final_reward": [-30.0, -40.0], "iterations_run": 3, "wall_s": 6.0,
+            "wall_s_per_iteration": 2.0, "device": "cpu: test", "feature_count": 531441,
+            "dictionary_size": [2000, 2000]}
+    faults = [{"seed": 0, "iteration": t, "quantity": "solve"} for t in (1, 2)]
+    _fake_run(out_root / "arm4-dpp", {**base, "algo": "dpp", "numerical_faults": faults},
+              iterations=3)
+    _fake_run(out_root / "arm4-lspi", {**base, "algo": "lspi", "numerical_faults": []},
+              iterations=3)
+    proc = reproduce("--report-only", "--out-root", str(out_root), "--docs", str(docs))
+    assert proc.returncode == 0, proc.stderr
+    rows = table_rows((docs / "results.md").read_text(), "arm4")
+    assert rows["DPP"][1] == ("0/2 (2 of 6 seed-iterations kept their state: non-finite solve or "
+                              "targets)")
+    assert rows["LSPI"][1] == "0/2"
+
+
 def test_command_line_errors():
     for args, message in ((["--only", "arm100"], "needs --stretch"),
                           (["--only", "arm7"], "unknown arm7"), (["--algos", "ppo"], "unknown ppo"),

@@ -45,6 +45,7 @@ an N x N factor, so ``kdpp-train`` runs the seeds as one-seed programs, one afte
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -58,8 +59,10 @@ from kdpp_jax.baselines.features import (
     check_dual_tractable,
     dual_action_weights,
     dual_preferences,
+    grid_center_diagonal,
     grid_feature_count,
     resolve_action_features,
+    ridge_resolution,
     state_rbf_grid,
     store_state_kernel,
 )
@@ -81,6 +84,7 @@ from kdpp_jax.samples import (
     empty_store,
     filled_chunks,
     leading_samples,
+    next_state_piece,
     next_state_values,
     store_chunk,
 )
@@ -504,6 +508,9 @@ class BaselineLearner:
         self.dtype = jnp.dtype(dtype)
         self.action_codes = jnp.asarray(env.action_codes, self.dtype)
         self.state_dim = int(env.observation_size)
+        #: rows of a chunk whose next state is evaluated, not read from the next row (the
+        #: Bellman residual's ``next_piece``; :func:`kdpp_jax.samples.next_state_piece`)
+        self.next_piece = next_state_piece(config.chunk_size, config.steps_per_trajectory)
         #: incremented each time ``iteration`` is traced (a retracing guard for tests)
         self.trace_count = 0
 
@@ -522,8 +529,9 @@ class DualGridLearner(BaselineLearner):
         num_actions, action_dim = self.action_codes.shape
         self.action_features = resolve_action_features(algo.action_features, num_actions,
                                                        action_dim)
-        self.state_grid = state_rbf_grid(env, algo.state_centers, self.dtype)
-        self.action_grid = (action_rbf_grid(self.action_codes, algo.action_centers, self.dtype)
+        self.state_grid = state_rbf_grid(env, algo.state_centers, self.dtype, algo.feature_scale)
+        self.action_grid = (action_rbf_grid(self.action_codes, algo.action_centers, self.dtype,
+                                            algo.feature_scale)
                             if self.action_features == "grid" else None)
         #: primal features F (a Python int), e.g. 9^4 x 3^4 = 531441 for the 4-DOF arm
         self.feature_count = grid_feature_count(self.state_dim, action_dim, num_actions,
@@ -535,9 +543,24 @@ class DualGridLearner(BaselineLearner):
             self.dtype.itemsize, algo.max_dual_gb, self.square_arrays(algo))
         self.action_table = action_table_gram(self.action_codes, self.action_features,
                                               self.action_grid, precision)  # (A, A)
+        #: k(x, x) at the grid's centre and the largest action factor (features.py, "Feature
+        #: scale"): ~1.77^d with the paper's bumps, ~1 with ``algo.feature_scale = "unit"``
+        self.center_diagonal = grid_center_diagonal(self.state_grid) * float(
+            jnp.max(jnp.diagonal(self.action_table)))
+        problem = ridge_resolution(self.ridge(config, algo), self.center_diagonal, self.dtype)
+        if problem:  # reported at the caller of the learner's constructor
+            own_init = type(self).__init__ is not DualGridLearner.__init__
+            warnings.warn(f"{self.name}: {problem}", RuntimeWarning,
+                          stacklevel=3 if own_init else 2)
         #: static sizes of the leading block each dual solve runs on (:func:`leading_block_sizes`)
         self.block_sizes = leading_block_sizes(config.store_capacity, config.chunk_size,
                                                algo.num_block_sizes)
+
+    @staticmethod
+    def ridge(config: LearnerConfig, algo) -> float:
+        """The ridge added to the dual system's diagonal: ``algo.ridge`` (LSPI's lambda); DPP
+        overrides it with ``sigma^2``."""
+        return float(algo.ridge)
 
     @staticmethod
     def square_arrays(algo) -> float:
@@ -594,6 +617,12 @@ class DppLinearLearner(DualGridLearner):
             #: the state holds an N x N factor per seed: seeds run one after another, each in
             #: its own program (``kdpp-train`` runs them as sub-runs), so only one is held
             self.seed_batching = "sequential"
+
+    @staticmethod
+    def ridge(config: LearnerConfig, algo) -> float:
+        """``sigma^2`` of ``K + sigma^2 I`` (the configured sigma; a ``hyper`` override at
+        ``init`` is not seen by the construction-time warning)."""
+        return float(config.sigma) ** 2
 
     @staticmethod
     def square_arrays(algo) -> float:

@@ -27,6 +27,24 @@ Conventions and decisions:
   actions, see :mod:`envs.arm`), where 3^N grid features over the codes would be both more numerous
   and a worse description of a set that is not a grid. ``"auto"`` picks grid for the product set,
   one-hot otherwise.
+* **Feature scale** (``feature_scale``). ``"peak"`` (the paper's bumps, each peaking at 1):
+  one dimension's diagonal ``g_i(u, u) = sum_k phi_k(u)^2`` is about 1.77 inside the range (1.39
+  at its ends), so ``k(x, x)`` grows as about 1.77^d (:func:`grid_center_diagonal`): 90 at the
+  4-DOF arm (with its action RBFs), 306 at 10, 2.9e5 at 20 (22 grid dimensions with the
+  task-space pair), 2.8e10 at 40 and 2.3e25 at 100. A ridge ``sigma^2 = 1e-4`` is then 3.6e-15
+  (40 DOF) and 4.4e-30 (100 DOF) of the diagonal, at or below float64 rounding: repeated or
+  nearly repeated samples (the arm's zero action, its joint limits) make ``K + sigma^2 I``
+  numerically singular and DPP's Cholesky fails (measured on an H200: the 100-DOF arm's solve
+  failed in 490 of 500 seed-iterations, the 40-DOF arm's from the fifth or sixth iteration on;
+  docs/results.md). ``"unit"`` divides each dimension's bumps by the square root of ``g_i`` at
+  the dimension's midpoint, so the feature vector at the grid's centre has norm 1 and ``k(x, x)``
+  is at most about 1 everywhere (less towards the range's ends), the scale of KDPP's Gaussian
+  kernel: the same ridge then regularises as much, relative to the data, as in KDPP. A constant
+  scale of the features is a rescaled ridge (``K -> c K`` with ``sigma^2 -> c sigma^2`` fits the
+  same function; tested), so ``"unit"`` changes the regulariser's strength relative to the data,
+  not the function class. ``"peak"`` stays the default (the paper's features; the 4-20 DOF rows
+  ran with it); the 40 and 100-DOF configs set ``"unit"``, and :func:`ridge_resolution` gives the
+  learners' warning where it is needed.
 * Because actions are discrete, the action factor is a ``(|A|, |A|)`` table ``K_A`` over the action
   set, looked up by action index: ``k([s, a], [s', a']) = K_s(s, s') K_A[a, a']``.
 * The all-action preferences factor like KDPP's (:mod:`kdpp_jax.preferences`): with dual weights c
@@ -47,6 +65,7 @@ import numpy as np
 from kdpp_jax.kernels import HIGHEST
 
 ACTION_FEATURES = ("auto", "grid", "onehot")
+FEATURE_SCALES = ("peak", "unit")
 
 
 class Intractable(Exception):
@@ -66,17 +85,23 @@ class Intractable(Exception):
 
 
 class RbfGrid(NamedTuple):
-    """Per-dimension RBF centres and widths of a tensor-product grid (a pytree)."""
+    """Per-dimension RBF centres, widths and bump scales of a tensor-product grid (a pytree)."""
 
     centers: jax.Array  # (d, K)
     width: jax.Array  # (d,)
+    scale: jax.Array | None = None  # (d,) factor on each dimension's bumps; None: 1 (the peak)
 
 
-def rbf_grid(low, high, dim: int, num_centers: int, dtype=jnp.float32) -> RbfGrid:
+def rbf_grid(low, high, dim: int, num_centers: int, dtype=jnp.float32,
+             feature_scale: str = "peak") -> RbfGrid:
     """``num_centers`` evenly spaced centres over [low, high] in each of ``dim`` dimensions, width =
-    spacing. ``low``/``high`` are scalars or ``(dim,)`` arrays with ``high > low``."""
+    spacing. ``low``/``high`` are scalars or ``(dim,)`` arrays with ``high > low``.
+    ``feature_scale``: ``"peak"`` (bumps peak at 1) or ``"unit"`` (each dimension's bumps scaled
+    so that their squared norm at the dimension's midpoint is 1; module docstring)."""
     if num_centers < 2:
         raise ValueError(f"an RBF grid needs at least 2 centres per dimension, got {num_centers}")
+    if feature_scale not in FEATURE_SCALES:
+        raise ValueError(f"feature_scale must be one of {FEATURE_SCALES}, got {feature_scale!r}")
     low = np.broadcast_to(np.asarray(low, np.float64), (dim,))
     high = np.broadcast_to(np.asarray(high, np.float64), (dim,))
     if not np.all(np.isfinite(low) & np.isfinite(high) & (high > low)):
@@ -84,10 +109,41 @@ def rbf_grid(low, high, dim: int, num_centers: int, dtype=jnp.float32) -> RbfGri
     t = np.linspace(0.0, 1.0, num_centers)
     centers = low[:, None] + (high - low)[:, None] * t[None, :]  # (d, K)
     width = (high - low) / (num_centers - 1)
-    return RbfGrid(jnp.asarray(centers, dtype), jnp.asarray(width, dtype))
+    if feature_scale == "peak":
+        return RbfGrid(jnp.asarray(centers, dtype), jnp.asarray(width, dtype))
+    mid = 0.5 * (low + high)
+    diag = np.sum(np.exp(-np.square((mid[:, None] - centers) / width[:, None])), axis=1)
+    return RbfGrid(jnp.asarray(centers, dtype), jnp.asarray(width, dtype),
+                   jnp.asarray(1.0 / np.sqrt(diag), dtype))
 
 
-def state_rbf_grid(env, num_centers: int, dtype=jnp.float32) -> RbfGrid:
+def grid_center_diagonal(grid: RbfGrid) -> float:
+    """``k(x_c, x_c)`` at the grid's centre x_c (each dimension's midpoint), a Python float
+    computed in float64 (2.3e25 at 102 dimensions of the paper's bumps; 1 with the unit scale)."""
+    centers = np.asarray(grid.centers, np.float64)
+    width = np.asarray(grid.width, np.float64)
+    scale = 1.0 if grid.scale is None else np.asarray(grid.scale, np.float64)
+    mid = 0.5 * (centers[:, :1] + centers[:, -1:])
+    diag = np.sum(np.exp(-np.square((mid - centers) / width[:, None])), axis=1) * np.square(scale)
+    return float(np.prod(diag))
+
+
+def ridge_resolution(ridge: float, diagonal: float, dtype) -> str | None:
+    """A warning's text when ``ridge`` is below ``1000 eps`` of the kernel's ``diagonal`` (the
+    dtype's rounding of a repeated sample's row), else None: the solve of ``K + ridge I`` is then
+    numerically singular wherever samples repeat (module docstring, "Feature scale")."""
+    relative = float(ridge) / float(diagonal)
+    floor = 1000.0 * float(jnp.finfo(dtype).eps)
+    if relative >= floor:
+        return None
+    return (f"the ridge {float(ridge):.3g} is {relative:.2g} of the grid kernel's diagonal at the "
+            f"grid centre ({float(diagonal):.3g}), below {floor:.2g} (1000 eps of "
+            f"{jnp.dtype(dtype).name}): K + ridge I can be numerically singular where samples "
+            "repeat; algo.feature_scale = 'unit' scales the features to a unit diagonal")
+
+
+def state_rbf_grid(env, num_centers: int, dtype=jnp.float32, feature_scale: str = "peak"
+                   ) -> RbfGrid:
     """The state grid over ``env.observation_bounds`` (a pair low, high of scalars or (ds,) arrays).
 
     Raises ``ValueError`` when the environment declares no bounds."""
@@ -97,16 +153,17 @@ def state_rbf_grid(env, num_centers: int, dtype=jnp.float32) -> RbfGrid:
             f"{type(env).__name__} has no observation_bounds (low, high): the RBF grid baselines "
             "need a bounded state range")
     low, high = bounds
-    return rbf_grid(low, high, int(env.observation_size), num_centers, dtype)
+    return rbf_grid(low, high, int(env.observation_size), num_centers, dtype, feature_scale)
 
 
-def action_rbf_grid(action_codes, num_centers: int, dtype=jnp.float32) -> RbfGrid:
+def action_rbf_grid(action_codes, num_centers: int, dtype=jnp.float32,
+                    feature_scale: str = "peak") -> RbfGrid:
     """The action grid over the range of the action codes ({-1, 0, 1}: centres -1, 0, 1, h = 1)."""
     codes = np.asarray(action_codes, np.float64)
     low, high = codes.min(), codes.max()
     if high <= low:  # a single action value: any bump through it will do
         low, high = low - 1.0, high + 1.0
-    return rbf_grid(low, high, codes.shape[1], num_centers, dtype)
+    return rbf_grid(low, high, codes.shape[1], num_centers, dtype, feature_scale)
 
 
 def resolve_action_features(mode: str, num_actions: int, action_dim: int) -> str:
@@ -127,17 +184,17 @@ def grid_feature_count(state_dim: int, action_dim: int, num_actions: int, state_
     return state_centers**state_dim * per_action
 
 
-def rbf_activations(u: jax.Array, centers: jax.Array, width) -> jax.Array:
-    """One dimension's bumps ``phi_k(u) = exp(-(u - c_k)^2 / (2 h^2))``, ``(n,), (K,) -> (n, K)``.
-    """
-    return jnp.exp(-0.5 * jnp.square((u[:, None] - centers[None, :]) / width))
+def rbf_activations(u: jax.Array, centers: jax.Array, width, scale=1.0) -> jax.Array:
+    """One dimension's bumps ``scale * exp(-(u - c_k)^2 / (2 h^2))``, ``(n,), (K,) -> (n, K)``."""
+    return scale * jnp.exp(-0.5 * jnp.square((u[:, None] - centers[None, :]) / width))
 
 
 def grid_activations(x: jax.Array, grid: RbfGrid) -> jax.Array:
     """Every dimension's bumps, ``(n, d) -> (d, n, K)``."""
     if x.ndim != 2 or x.shape[1] != grid.centers.shape[0]:
         raise ValueError(f"expected (n, {grid.centers.shape[0]}) points, got {x.shape}")
-    return jax.vmap(rbf_activations, in_axes=(1, 0, 0))(x, grid.centers, grid.width)
+    scale = jnp.ones_like(grid.width) if grid.scale is None else grid.scale
+    return jax.vmap(rbf_activations, in_axes=(1, 0, 0, 0))(x, grid.centers, grid.width, scale)
 
 
 def grid_gram_from_activations(act_x: jax.Array, act_y: jax.Array, precision=HIGHEST) -> jax.Array:
@@ -205,16 +262,22 @@ def explicit_grid_features(states, actions, state_grid: RbfGrid, action_codes, m
     def kron_rows(a, b):
         return (a[:, :, None] * b[:, None, :]).reshape(a.shape[0], -1)
 
+    def scales(grid):
+        d = grid.centers.shape[0]
+        return np.ones(d) if grid.scale is None else np.asarray(grid.scale, np.float64)
+
     feats = np.ones((states.shape[0], 1))
     sc, sw = np.asarray(state_grid.centers, np.float64), np.asarray(state_grid.width, np.float64)
+    ss = scales(state_grid)
     for i in range(states.shape[1]):
-        feats = kron_rows(feats, bumps(states[:, i], sc[i], sw[i]))
+        feats = kron_rows(feats, ss[i] * bumps(states[:, i], sc[i], sw[i]))
     if mode == "onehot":
         return kron_rows(feats, np.eye(codes.shape[0])[actions])
     ac, aw = np.asarray(action_grid.centers, np.float64), np.asarray(action_grid.width, np.float64)
+    sa = scales(action_grid)
     a = codes[actions]
     for j in range(a.shape[1]):
-        feats = kron_rows(feats, bumps(a[:, j], ac[j], aw[j]))
+        feats = kron_rows(feats, sa[j] * bumps(a[:, j], ac[j], aw[j]))
     return feats
 
 

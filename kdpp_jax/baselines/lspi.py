@@ -90,6 +90,7 @@ from kdpp_jax.samples import (
     append_samples,
     empty_store,
     filled_chunks,
+    next_state_values,
     store_chunk,
 )
 
@@ -170,16 +171,25 @@ def lspi_dual_policy_iteration(store: SampleStore, c, state_kernel: Callable, ac
     return jax.lax.fori_loop(0, iterations, one_round, (c, jnp.array(True), jnp.array(True)))
 
 
-def bellman_residual_sums(store: SampleStore, q_fn: Callable, gamma, chunk_size: int, dtype):
+def bellman_residual_sums(store: SampleStore, q_fn: Callable, gamma, chunk_size: int, dtype,
+                          next_piece: int | None = None):
     """Sums over stored samples of ``b_n^2`` and ``(Q(x_n) - b_n)^2`` with the backed-up target
-    ``b_n = r_n + gamma max_a Q(s'_n, a)``; ``q_fn(states (n, ds)) -> (n, |A|)`` (chunked)."""
+    ``b_n = r_n + gamma max_a Q(s'_n, a)``; ``q_fn(states (n, ds)) -> (n, |A|)`` (chunked).
+
+    ``next_piece``: with it, ``Q(s'_n, .)`` is the chunk's next row of ``Q(s, .)`` where the next
+    state is that row's state, and only the rest are evaluated, ``next_piece`` rows at a time
+    (:func:`kdpp_jax.samples.next_state_values`; :func:`~kdpp_jax.samples.next_state_piece` of
+    the chunk bounds them): one ``q_fn`` pass per chunk instead of two. None: every row's."""
     num_chunks = filled_chunks(store, chunk_size)
 
     def body(carry):
         i, target_sq, residual_sq = carry
         obs, act, rew, nxt, valid = store_chunk(store, i, chunk_size)
-        q_sa = jnp.take_along_axis(q_fn(obs), act[:, None], axis=1)[:, 0]
-        b = rew + gamma * jnp.max(q_fn(nxt), axis=-1)
+        q_s = q_fn(obs)
+        q_sa = jnp.take_along_axis(q_s, act[:, None], axis=1)[:, 0]
+        q_next = (q_fn(nxt) if next_piece is None
+                  else next_state_values(obs, nxt, valid, q_s, q_fn, next_piece))
+        b = rew + gamma * jnp.max(q_next, axis=-1)
         b, q_sa = jnp.where(valid, b, 0.0), jnp.where(valid, q_sa, 0.0)
         return i + 1, target_sq + b @ b, residual_sq + jnp.sum(jnp.square(q_sa - b))
 
@@ -190,12 +200,12 @@ def bellman_residual_sums(store: SampleStore, q_fn: Callable, gamma, chunk_size:
 
 
 def dual_bellman_residual(store: SampleStore, c, state_kernel: Callable, action_table, gamma,
-                          chunk_size: int, precision=HIGHEST):
+                          chunk_size: int, precision=HIGHEST, next_piece: int | None = None):
     """:func:`bellman_residual_sums` for the dual Q of ``c`` over the stored samples."""
     w = dual_action_weights(c, store.action, action_table, store.mask)  # (A, N)
     return bellman_residual_sums(
         store, lambda x: dual_preferences(state_kernel, x, w, precision), gamma, chunk_size,
-        c.dtype)
+        c.dtype, next_piece)
 
 
 def relative_residual(target_sq, residual_sq) -> jax.Array:
@@ -222,7 +232,7 @@ class LspiLearner(DualGridLearner):
                 store, weights, kern, self.action_table, h.gamma, self.algo.ridge,
                 self.algo.policy_iterations, c.chunk_size, prec)
             sums = dual_bellman_residual(store, new_weights, kern, self.action_table, h.gamma,
-                                         c.chunk_size, prec)
+                                         c.chunk_size, prec, self.next_piece)
             return new_weights, (solution_ok, system_ok, sums)
 
         weights, (solution_ok, system_ok, (target_sq, residual_sq)) = fit_on_leading_block(
@@ -368,12 +378,12 @@ def klspi_policy_iteration(d: Dictionary, w, store: SampleStore, action_codes, p
 
 
 def kernel_bellman_residual(d: Dictionary, w, store: SampleStore, action_codes, params, gamma,
-                            chunk_size: int, precision=HIGHEST):
+                            chunk_size: int, precision=HIGHEST, next_piece: int | None = None):
     """:func:`bellman_residual_sums` for ``Q(x) = k_M(x)^T w``."""
     aw = action_weights(d, w, action_codes, params, precision)
     return bellman_residual_sums(
         store, lambda x: preferences_from_weights(x, d, aw, params, precision), gamma, chunk_size,
-        w.dtype)
+        w.dtype, next_piece)
 
 
 class KlspiLearner(BaselineLearner):
@@ -439,7 +449,7 @@ class KlspiLearner(BaselineLearner):
                 dk, state.weights[:k], samples, self.action_codes, params, h.gamma,
                 self.algo.ridge, self.algo.policy_iterations, c.chunk_size, prec)
             sums = kernel_bellman_residual(dk, w, samples, self.action_codes, params, h.gamma,
-                                           c.chunk_size, prec)
+                                           c.chunk_size, prec, self.next_piece)
             return jnp.pad(w, (0, cap - k)), sol_ok, sys_ok, sums
 
         weights, solution_ok, system_ok, (target_sq, residual_sq) = on_leading_block(
