@@ -334,8 +334,10 @@ def summary_numbers(summary: dict, run_dir: Path) -> dict:
         "wall_s": summary.get("wall_s"),
         "s_per_iteration": summary.get("wall_s_per_iteration"),
         "s_per_iteration_median": float(np.median(walls)) if walls else None,
-        # seed-iterations whose targets or solve were not finite (each kept its previous state)
-        "numerical_faults": len(summary.get("numerical_faults") or []),
+        # seed-iterations whose targets or solve were not finite (each kept its previous state;
+        # one entry per quantity in summary.json, so a seed-iteration may have two)
+        "numerical_faults": len({(f.get("seed"), f.get("iteration"))
+                                 for f in summary.get("numerical_faults") or []}),
         "seed_iterations": seed_iterations(run_dir),
     }
 

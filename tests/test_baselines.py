@@ -114,12 +114,13 @@ def primal_dpp_targets(phi, theta, obs, act, rew, nxt, gamma, eta):
 # --- features ------------------------------------------------------------------------------------
 
 
+@pytest.mark.parametrize("scale", ["peak", "unit"])
 @pytest.mark.parametrize("mode", ["grid", "onehot"])
-def test_factorised_grid_kernel_equals_explicit_features(x64, rng, mode):
-    state_grid = rbf_grid(np.array([-1.0, 0.0]), np.array([1.0, 2.0]), 2, 3, jnp.float64)
+def test_factorised_grid_kernel_equals_explicit_features(x64, rng, mode, scale):
+    state_grid = rbf_grid(np.array([-1.0, 0.0]), np.array([1.0, 2.0]), 2, 3, jnp.float64, scale)
     single = np.array([[0.0, 0], [-1, 0], [1, 0], [0, -1], [0, 1]])  # the arm's single-joint set
     codes = PRODUCT_CODES if mode == "grid" else single
-    action_grid = action_rbf_grid(codes, 3, jnp.float64)
+    action_grid = action_rbf_grid(codes, 3, jnp.float64, scale)
     np.testing.assert_allclose(action_grid.centers, [[-1, 0, 1]] * 2)  # centres -1, 0, 1; h = 1
     np.testing.assert_allclose(state_grid.width, [1.0, 1.0])  # the centre spacing
     s1, s2 = rng.uniform(-1, 2, size=(7, 2)), rng.uniform(-1, 2, size=(5, 2))
@@ -158,8 +159,9 @@ def test_unit_feature_scale_sets_the_centre_diagonal_to_one(x64, rng):
 def test_peak_features_make_the_ridge_vanish_at_high_dimension(x64, rng):
     """The reason for "unit": at 102 grid dimensions (the 100-DOF arm's observation) k(x, x) is
     ~1e25 with the paper's bumps, and with repeated samples chol(K + 1e-4 I) fails in float64;
-    with the unit scale it succeeds. The learners warn when the ridge is below 1000 eps of the
-    centre diagonal: at 40 joints with "peak", not with "unit" or at 10 joints."""
+    with the unit scale it succeeds. The learners warn, at their constructor's caller, when the
+    ridge is below 100 eps of the centre diagonal: at 40 joints with "peak", not with "unit" or
+    at 10 joints; in float32 at the unit scale the hint is the dtype, not the scale."""
     d = 102
     x = rng.uniform(-0.3, 0.3, size=(40, d))
     x = jnp.asarray(np.concatenate([x, x]))  # every sample twice
@@ -171,10 +173,13 @@ def test_peak_features_make_the_ridge_vanish_at_high_dimension(x64, rng):
     assert ridge_resolution(1e-4, 2.3e10, jnp.float64) is not None
     assert ridge_resolution(1e-4, 2.5e5, jnp.float64) is None
     cfg = LearnerConfig(**TINY_KDPP)
-    with pytest.warns(RuntimeWarning, match="feature_scale = 'unit'"):
+    with pytest.warns(RuntimeWarning, match="feature_scale = 'unit'") as dpp:
         DppLinearLearner(PlanarArm(40), cfg, AlgoConfig(name="dpp"), dtype=jnp.float64)
-    with pytest.warns(RuntimeWarning, match="the ridge 0.0001 is"):
+    with pytest.warns(RuntimeWarning, match="the ridge 0.0001 is") as lspi:
         LspiLearner(PlanarArm(40), cfg, AlgoConfig(), dtype=jnp.float64)
+    assert dpp[0].filename == lspi[0].filename == __file__
+    assert "x64" in ridge_resolution(1e-6, 1.0, jnp.float32)  # unit scale, float32
+    assert ridge_resolution(1e-4, 1.0, jnp.float32) is None
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         unit = DppLinearLearner(PlanarArm(40), cfg, AlgoConfig(feature_scale="unit"),

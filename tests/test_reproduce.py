@@ -200,15 +200,18 @@ def test_report_renders_baselines_and_intractable_runs(tmp_path):
 
 
 def test_report_counts_the_seed_iterations_a_fault_kept(tmp_path):
-    """A run whose solves failed says so in its success cell: the numerical faults of
-    summary.json against the seed-iterations of metrics.jsonl; a run without faults does not."""
+    """A run whose solves failed says so in its success cell: the seed-iterations with a
+    numerical fault in summary.json against those of metrics.jsonl; a run without faults does
+    not."""
     pytest.importorskip("matplotlib")
     out_root, docs = tmp_path / "runs", tmp_path / "docs"
     base = {"seeds": 2, "success_rate": 0.0, "iterations_to_success": [None, None],
             "final_reward": [-30.0, -40.0], "iterations_run": 3, "wall_s": 6.0,
             "wall_s_per_iteration": 2.0, "device": "cpu: test", "feature_count": 531441,
             "dictionary_size": [2000, 2000]}
-    faults = [{"seed": 0, "iteration": t, "quantity": "solve"} for t in (1, 2)]
+    # two quantities at one seed-iteration count once (LSPI reports both for one bad solution)
+    faults = [{"seed": 0, "iteration": t, "quantity": q} for t, q in
+              ((1, "solve"), (2, "DPP targets"), (2, "solve"))]
     _fake_run(out_root / "arm4-dpp", {**base, "algo": "dpp", "numerical_faults": faults},
               iterations=3)
     _fake_run(out_root / "arm4-lspi", {**base, "algo": "lspi", "numerical_faults": []},

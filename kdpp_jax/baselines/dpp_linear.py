@@ -548,10 +548,10 @@ class DualGridLearner(BaselineLearner):
         self.center_diagonal = grid_center_diagonal(self.state_grid) * float(
             jnp.max(jnp.diagonal(self.action_table)))
         problem = ridge_resolution(self.ridge(config, algo), self.center_diagonal, self.dtype)
-        if problem:  # reported at the caller of the learner's constructor
-            own_init = type(self).__init__ is not DualGridLearner.__init__
-            warnings.warn(f"{self.name}: {problem}", RuntimeWarning,
-                          stacklevel=3 if own_init else 2)
+        if problem:  # at the caller of the constructor: past each __init__ of the chain here
+            inits = sum(1 for k in type(self).__mro__
+                        if issubclass(k, DualGridLearner) and "__init__" in vars(k))
+            warnings.warn(f"{self.name}: {problem}", RuntimeWarning, stacklevel=1 + inits)
         #: static sizes of the leading block each dual solve runs on (:func:`leading_block_sizes`)
         self.block_sizes = leading_block_sizes(config.store_capacity, config.chunk_size,
                                                algo.num_block_sizes)

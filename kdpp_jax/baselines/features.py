@@ -35,8 +35,8 @@ Conventions and decisions:
   (40 DOF) and 4.4e-30 (100 DOF) of the diagonal, at or below float64 rounding: repeated or
   nearly repeated samples (the arm's zero action, its joint limits) make ``K + sigma^2 I``
   numerically singular and DPP's Cholesky fails (measured on an H200: the 100-DOF arm's solve
-  failed in 490 of 500 seed-iterations, the 40-DOF arm's from the fifth or sixth iteration on;
-  docs/results.md). ``"unit"`` divides each dimension's bumps by the square root of ``g_i`` at
+  failed in all but one iteration of each seed, the 40-DOF arm's in nearly every one from the
+  5th-10th on; docs/results.md). ``"unit"`` divides each dimension's bumps by the square root of ``g_i`` at
   the dimension's midpoint, so the feature vector at the grid's centre has norm 1 and ``k(x, x)``
   is at most about 1 everywhere (less towards the range's ends), the scale of KDPP's Gaussian
   kernel: the same ridge then regularises as much, relative to the data, as in KDPP. A constant
@@ -129,17 +129,22 @@ def grid_center_diagonal(grid: RbfGrid) -> float:
 
 
 def ridge_resolution(ridge: float, diagonal: float, dtype) -> str | None:
-    """A warning's text when ``ridge`` is below ``1000 eps`` of the kernel's ``diagonal`` (the
+    """A warning's text when ``ridge`` is below ``100 eps`` of the kernel's ``diagonal`` (the
     dtype's rounding of a repeated sample's row), else None: the solve of ``K + ridge I`` is then
-    numerically singular wherever samples repeat (module docstring, "Feature scale")."""
+    numerically singular wherever samples repeat (module docstring, "Feature scale"; the 40-DOF
+    arm's DPP failed at 16 eps in float64, the 20-DOF arm's ran at 1.5e6 eps)."""
     relative = float(ridge) / float(diagonal)
-    floor = 1000.0 * float(jnp.finfo(dtype).eps)
+    floor = 100.0 * float(jnp.finfo(dtype).eps)
     if relative >= floor:
         return None
+    if diagonal > 10.0:  # the paper's bumps at several dimensions: the scale is the cause
+        hint = "algo.feature_scale = 'unit' scales the features to a unit diagonal"
+    else:
+        hint = "a larger ridge or run.x64 = true lifts it"
     return (f"the ridge {float(ridge):.3g} is {relative:.2g} of the grid kernel's diagonal at the "
-            f"grid centre ({float(diagonal):.3g}), below {floor:.2g} (1000 eps of "
+            f"grid centre ({float(diagonal):.3g}), below {floor:.2g} (100 eps of "
             f"{jnp.dtype(dtype).name}): K + ridge I can be numerically singular where samples "
-            "repeat; algo.feature_scale = 'unit' scales the features to a unit diagonal")
+            f"repeat; {hint}")
 
 
 def state_rbf_grid(env, num_centers: int, dtype=jnp.float32, feature_scale: str = "peak"
