@@ -45,6 +45,25 @@ def _normalize(config_dict) -> dict:
     return json.loads(json.dumps(config_dict))
 
 
+#: the ``[algo]`` keys besides ``name`` that KDPP and KLSPI read; the others belong to the grid
+#: baselines (DPP, LSPI) and cannot change these learners' results
+ALGO_KEYS_READ = {"kdpp": ("num_block_sizes",),
+                  "klspi": ("policy_iterations", "ridge", "num_block_sizes")}
+
+
+def _read_keys(config: dict) -> dict:
+    """``config`` without the ``[algo]`` keys its learner does not read (:data:`ALGO_KEYS_READ`),
+    so that, e.g., the grid's ``algo.feature_scale`` set in a config file does not stop a KDPP
+    run of that file from resuming; DPP and LSPI compare every key."""
+    algo = config.get("algo") if isinstance(config, dict) else None
+    if not isinstance(algo, dict):
+        return config
+    read = ALGO_KEYS_READ.get(algo.get("name", "kdpp"))
+    if read is None:
+        return config
+    return {**config, "algo": {k: v for k, v in algo.items() if k == "name" or k in read}}
+
+
 def _digest(leaves, meta_without_digest: dict) -> str:
     h = hashlib.sha256()
     for leaf in leaves:
@@ -195,7 +214,8 @@ def _first_difference(a, b, prefix="", defaults=None):
 def config_difference(saved: dict, config_dict: dict) -> str | None:
     """The dotted key of the first difference between the config a run was written with and
     ``config_dict``, or None: a key added to the code since, left at its default, is none."""
-    return _first_difference(_normalize(saved), _normalize(config_dict), defaults=code_defaults())
+    return _first_difference(_read_keys(_normalize(saved)), _read_keys(_normalize(config_dict)),
+                             defaults=code_defaults())
 
 
 def _lookup(config: dict, dotted: str):
@@ -229,7 +249,7 @@ def load_latest_checkpoint(directory, template_state, config_dict, force: bool =
             print(f"kdpp-train: warning: skipping damaged checkpoint {path} ({e})", file=stream,
                   flush=True)
             continue
-        key = _first_difference(meta["config"], want, defaults=defaults)
+        key = _first_difference(_read_keys(meta["config"]), _read_keys(want), defaults=defaults)
         if key is not None and not force:
             raise ConfigError(
                 f"checkpoint {path} was written with another config: {key} is "

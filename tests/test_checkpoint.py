@@ -152,6 +152,26 @@ def test_a_key_added_since_counts_at_its_default(tmp_path, learner_state):
         load_latest_checkpoint(d, template, lacking)
 
 
+def test_grid_baseline_keys_do_not_stop_a_kdpp_resume(tmp_path, learner_state):
+    """[algo] keys that only DPP and LSPI read (a config file's ``feature_scale``, the grid's
+    centres) are no difference for a KDPP checkpoint; ones KDPP reads, and the name, still are;
+    for DPP every key counts."""
+    from kdpp_jax.checkpoint import config_difference
+
+    cfg, state, template = learner_state
+    d = tmp_path / "ck"
+    save_checkpoint(d, state, 1, [None, None], EXTRA, cfg.to_dict())
+    path = write(tmp_path, TINY6, "b.toml")
+    grid = load_config(path, ["algo.feature_scale='unit'", "algo.state_centers=5"]).to_dict()
+    assert load_latest_checkpoint(d, template, grid).iteration == 1
+    with pytest.raises(ConfigError, match="algo.num_block_sizes"):
+        load_latest_checkpoint(d, template, load_config(path, ["algo.num_block_sizes=1"]).to_dict())
+    dpp = dict(cfg.to_dict(), algo=dict(cfg.to_dict()["algo"], name="dpp"))
+    assert config_difference(dpp, dict(dpp, algo=dict(dpp["algo"], feature_scale="unit"))) == (
+        "algo.feature_scale")
+    assert config_difference(cfg.to_dict(), dpp) == "algo.name"
+
+
 # --- the command line ---------------------------------------------------------------------------
 
 
