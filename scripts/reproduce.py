@@ -608,8 +608,9 @@ def _tick_label(arm: Arm, arm_rows: dict) -> str:
         features = features_cell(row) if algo not in KERNEL_ALGOS else "-"
         if row["status"] in ("failed", "intractable"):
             lines.append(_status_note(row) + ("" if features == "-" else f" ({features})"))
-        elif row["status"] == "ok" and algo not in KERNEL_ALGOS:
-            lines.append(f"{LABEL[algo]}: {features}")
+        elif row["status"] == "ok" and algo not in KERNEL_ALGOS:  # short: arms sit side by side
+            lines.append(f"{LABEL[algo]}: " + features.replace(" primal", " features")
+                         .replace("dual basis", "N ="))
     return "\n".join(lines)
 
 
@@ -617,7 +618,7 @@ def plot_dictionary_size(rows: list[dict], path: Path) -> None:
     """Mean dictionary size per arm (bars: KDPP, KLSPI; min-max whiskers), DPP/LSPI as labels."""
     plt = _pyplot()
     arms = [a for a in ARMS if any(r["arm"] == a.name for r in rows)] or [ARMS[0]]
-    fig, ax = plt.subplots(figsize=(max(5.0, 2.0 * len(arms) + 1.5), 4.2))
+    fig, ax = plt.subplots(figsize=(max(5.0, 2.3 * len(arms) + 1.5), 4.2))
     width, ticks, labelled = 0.36, [], set()
 
     def once(label):  # a legend entry the first time only
