@@ -211,6 +211,27 @@ def run_subprocess(argv, out, err, timeout, grace):
             proc.wait()
 
 
+def grace_hint(run_dir: Path, grace: float) -> str:
+    """For a run killed after its grace: how long its longest iteration took (one metrics.jsonl
+    row's ``wall_s``) when that exceeds the grace, since the run stops cleanly only between
+    iterations; "" otherwise."""
+    walls = []
+    try:
+        lines = (run_dir / "metrics.jsonl").read_text().splitlines()
+    except OSError:
+        return ""
+    for line in lines:
+        try:
+            walls.append(float(json.loads(line)["wall_s"]))
+        except (ValueError, KeyError, TypeError):
+            continue
+    longest = max(walls, default=0.0)
+    if longest <= grace:
+        return ""
+    return (f"; its iterations took up to {longest:.0f} s: a --grace above that lets it stop "
+            "after the iteration in progress with its checkpoint")
+
+
 def run_combination(arm: Arm, algo: str, args, out_root: Path, resume: bool = False) -> dict:
     """Runs one (arm, algorithm) as a subprocess; returns and writes its ``reproduce.json``.
     With ``resume``, continues the run's newest checkpoint; the record's ``elapsed_s`` then adds
@@ -246,6 +267,8 @@ def run_combination(arm: Arm, algo: str, args, out_root: Path, resume: bool = Fa
             reason = "exit code 0 but no summary.json" + (f"; {tail}" if tail else "")
         if reason is not None and rc in (130, 143) and has_checkpoint(run_dir):
             reason += "; stopped with its checkpoint (continue with --resume)"
+        if reason is not None and rc is None and "killed" in reason:
+            reason += grace_hint(run_dir, args.grace)
         record["status"] = "failed"
         record["reason"] = reason or tail or f"exit code {rc}"
     (run_dir / "reproduce.json").write_text(json.dumps(record, indent=2) + "\n")

@@ -246,6 +246,21 @@ def test_a_run_past_its_timeout_is_recorded_as_failed(tmp_path):
     assert "timed out after 0.5 s" in (tmp_path / "docs" / "results.md").read_text()
 
 
+def test_a_kill_after_the_grace_says_how_long_an_iteration_took(tmp_path):
+    """A run killed after its grace stopped mid-iteration: the reason names its longest
+    iteration where that exceeds the grace (the arm40 LSPI run lost five iterations so)."""
+    module = _reproduce_module()
+    run = tmp_path / "run"
+    run.mkdir()
+    rows = [{"iteration": 0, "seed": 0, "wall_s": 3.0}, {"iteration": 1, "seed": 0, "wall_s": 29.4}]
+    (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows) + "{torn")
+    assert module.grace_hint(run, 25.0) == ("; its iterations took up to 29 s: a --grace above "
+                                            "that lets it stop after the iteration in progress "
+                                            "with its checkpoint")
+    assert module.grace_hint(run, 60.0) == ""
+    assert module.grace_hint(tmp_path / "none", 25.0) == ""
+
+
 def _reproduce_module():
     sys.path.insert(0, str(ROOT / "scripts"))
     import reproduce as module
