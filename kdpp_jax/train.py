@@ -457,6 +457,11 @@ def train(cfg: Config, out_dir: Path, label: str | None = "kdpp", quiet: bool = 
             signal.signal(sig, handler)
 
 
+#: faults of one seed printed as warnings (a run whose solve fails every iteration, e.g. DPP with
+#: the paper's RBFs at 100 DOF, would print one line per iteration); summary.json keeps them all
+FAULTS_SHOWN = 3
+
+
 def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoint_every,
            seed_keys=None, final_checkpoint: bool = True, learner=None) -> dict:
     import jax
@@ -555,8 +560,13 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
                    if not bool(metrics[flag][i])]
             for q in bad:
                 faults.append({"seed": int(i), "iteration": int(t), "quantity": q})
-                print(f"{label}: warning: seed {i}, iteration {t}: non-finite {q}; the previous "
-                      "alpha was kept", file=sys.stderr)
+                shown = sum(f["seed"] == int(i) for f in faults)
+                if shown <= FAULTS_SHOWN:
+                    print(f"{label}: warning: seed {i}, iteration {t}: non-finite {q}; the "
+                          "previous alpha was kept", file=sys.stderr)
+                if shown == FAULTS_SHOWN:
+                    print(f"{label}: warning: seed {i}: further faults are not shown (all are in "
+                          "summary.json, numerical_faults)", file=sys.stderr)
         if np.any(metrics["dictionary_full"]) and not warned:
             warned.append(t)
             print(f"{label}: warning: the dictionary reached its capacity "

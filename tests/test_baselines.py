@@ -975,6 +975,33 @@ def test_kdpp_train_runs_a_baseline(tmp_path, capsys, restore_x64, baseline_runs
         np.testing.assert_allclose(row["target_rms"], float(m["target_rms"]), rtol=1e-9)
 
 
+def test_kdpp_train_shows_a_few_faults_per_seed_and_keeps_them_all(tmp_path, capsys,
+                                                                     restore_x64, monkeypatch):
+    """A run whose every iteration faults (NaN rewards: DPP's targets and solve, two quantities
+    each) prints FAULTS_SHOWN warnings for the seed and one line that the rest are not shown;
+    summary.json holds every fault."""
+    import kdpp_jax.train as train_module
+    from kdpp_jax.train import FAULTS_SHOWN, main
+
+    class NanArm(PlanarArm):
+        def step(self, state, action):
+            nxt = super().step(state, action)
+            return nxt._replace(reward=jnp.full_like(nxt.reward, jnp.nan))
+
+    monkeypatch.setattr(train_module, "build_env", lambda cfg: NanArm(2))
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY_TOML)
+    out = tmp_path / "run"
+    assert main([str(cfg), "--quiet", "--seeds", "1", "--out", str(out), "--set",
+                 "algo.name=dpp", "--set", "algo.num_block_sizes=1", "--set",
+                 "kdpp.max_iterations=3"]) == 0
+    err = capsys.readouterr().err
+    assert FAULTS_SHOWN == 3 and err.count("non-finite") == FAULTS_SHOWN
+    assert err.count("seed 0: further faults are not shown") == 1
+    faults = json.loads((out / "summary.json").read_text())["numerical_faults"]
+    assert len(faults) == 6 and {f["quantity"] for f in faults} == {"DPP targets", "solve"}
+
+
 def test_kdpp_train_runs_kept_factor_seeds_one_after_another(tmp_path, capsys, restore_x64,
                                                              monkeypatch):
     """DPP with algo.incremental_factor: each seed a sub-run in seed-XX/ with its key of the
