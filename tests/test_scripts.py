@@ -280,3 +280,25 @@ def test_exploration_stats_reads_the_scheduled_temperature_from_a_checkpoint(tmp
     z = np.exp(2.0 * (psi - psi.max(1, keepdims=True)))
     expect = np.median(z.max(1) / z.sum(1))
     np.testing.assert_allclose(rows[0]["greedy_probability"], expect, rtol=1e-5)
+
+
+def test_grid_conditioning_reports_both_scales(tmp_path):
+    """The conditioning script on a tiny arm (a subprocess: it turns float64 on): four systems,
+    each with its figures; the figures of a known matrix are its own."""
+    sys.path.insert(0, str(ROOT / "scripts"))
+    from conftest import TINY_TOML
+    from grid_conditioning import system_figures
+
+    f = system_figures(np.diag([1.0, 1e-3]), np.array([1.0, 1.0]))
+    assert np.isclose(f["condition"], 1e3) and f["relative_residual"] < 1e-15
+    assert np.isclose(f["diagonal_median"], 0.5005)
+    (tmp_path / "tiny.toml").write_text(TINY_TOML)
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "grid_conditioning.py"),
+                           str(tmp_path / "tiny.toml"), "--iterations", "2"],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    assert "48 stored samples from 2 LSPI iterations" in proc.stdout
+    for scale in ("peak", "unit"):
+        for what in ("DPP K + sigma^2 I", "LSPI K - gamma K'_pi + lambda I"):
+            assert f"  {scale:4s} {what}" in proc.stdout
+    assert proc.stdout.count("  condition ") == 4
