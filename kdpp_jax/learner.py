@@ -157,13 +157,9 @@ def _chunk_targets(d: Dictionary, w, ka, store: SampleStore, i, action_codes, pa
     ks = state_gram(obs, d.states, params, precision)  # (c, C)
     psi_s = jnp.matmul(ks, w.weights.T, precision=precision)  # (c, A)
 
-    def evaluate(states):
-        return preferences_from_weights(states, d, w, params, precision)
-
-    if piece is None:
-        psi_next = evaluate(nxt)  # (c, A)
-    else:
-        psi_next = next_state_values(obs, nxt, valid, psi_s, evaluate, piece)
+    psi_next = next_state_values(  # (c, A)
+        obs, nxt, valid, psi_s, lambda x: preferences_from_weights(x, d, w, params, precision),
+        piece)
     psi_sa = jnp.take_along_axis(psi_s, act[:, None], axis=1)[:, 0]
     y = jnp.where(valid, dpp_target(psi_sa, psi_s, psi_next, rew, gamma, eta), 0.0)
     knm = jnp.where(valid[:, None], ks * ka[act], 0.0)  # (c, C) k([s_n, a_n], x~_m)

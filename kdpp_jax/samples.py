@@ -98,9 +98,10 @@ def next_state_piece(rows: int, steps_per_trajectory: int) -> int:
     return min(rows, -(-need // 8) * 8)
 
 
-def next_state_values(obs, next_obs, valid, values_s, evaluate, piece: int) -> jax.Array:
+def next_state_values(obs, next_obs, valid, values_s, evaluate, piece: int | None) -> jax.Array:
     """``f(s'_n)`` for rows ``n`` of consecutive stored samples, from ``values_s = f(s_n)``
-    (``(R, ...)``), with ``evaluate: states (piece, ds) -> f (piece, ...)``.
+    (``(R, ...)``), with ``evaluate: states (piece, ds) -> f (piece, ...)``. ``piece`` None:
+    ``evaluate(next_obs)`` on every row, directly (``values_s`` unused, invalid rows as it gives).
 
     The rollouts append trajectory by trajectory, so a sample's next state is bit for bit the next
     row's state at every step of a trajectory but its last: there ``f(s'_n)`` is ``values_s``'s
@@ -108,6 +109,8 @@ def next_state_values(obs, next_obs, valid, values_s, evaluate, piece: int) -> j
     them for ``R`` rows of J-step trajectories) are evaluated, gathered to the front, ``piece`` at
     a time in a while loop: exact in any layout (a store without that order has every row
     evaluated, just more slowly). Rows not ``valid`` are 0."""
+    if piece is None:
+        return evaluate(next_obs)
     rows = obs.shape[0]
     same = jnp.all(next_obs[:-1] == obs[1:], axis=1) & valid[:-1] & valid[1:]
     follows = jnp.concatenate([same, jnp.zeros((1,), bool)])

@@ -216,13 +216,9 @@ def grace_hint(run_dir: Path, grace: float) -> str:
     row's ``wall_s``) when that exceeds the grace, since the run stops cleanly only between
     iterations; "" otherwise."""
     walls = []
-    try:
-        lines = (run_dir / "metrics.jsonl").read_text().splitlines()
-    except OSError:
-        return ""
-    for line in lines:
+    for row in metric_rows(run_dir) or []:
         try:
-            walls.append(float(json.loads(line)["wall_s"]))
+            walls.append(float(row["wall_s"]))
         except (ValueError, KeyError, TypeError):
             continue
     longest = max(walls, default=0.0)
@@ -296,23 +292,33 @@ def _mean(values):
     return float(np.mean(v)) if v else None
 
 
-def iteration_wall_times(run_dir: Path, seeds_in_turn: bool = False) -> list[float]:
-    """Wall time of each iteration from metrics.jsonl: one value per iteration, shared by the
-    seeds of a batched run; summed over the seeds that ran it where they ran one after another
-    (``seeds_in_turn``, each row then its own seed's time), so both read as the time of one
-    iteration of every seed."""
-    walls, seen = {}, set()
+def metric_rows(run_dir: Path) -> list[dict] | None:
+    """The rows of a run's metrics.jsonl that parse as JSON objects (a torn last line is
+    skipped); None without the file."""
     try:
         lines = (run_dir / "metrics.jsonl").read_text().splitlines()
     except OSError:
-        return []
+        return None
+    rows = []
     for line in lines:
         try:
             row = json.loads(line)
         except json.JSONDecodeError:
             continue
-        if isinstance(row, dict) and isinstance(row.get("iteration"), int) \
-                and row.get("wall_s") is not None:
+        if isinstance(row, dict):
+            rows.append(row)
+    return rows
+
+
+def iteration_wall_times(run_dir: Path, seeds_in_turn: bool = False,
+                         rows: list[dict] | None = None) -> list[float]:
+    """Wall time of each iteration from metrics.jsonl (or its ``rows``, read already): one value
+    per iteration, shared by the seeds of a batched run; summed over the seeds that ran it where
+    they ran one after another (``seeds_in_turn``, each row then its own seed's time), so both
+    read as the time of one iteration of every seed."""
+    walls, seen = {}, set()
+    for row in (metric_rows(run_dir) or []) if rows is None else rows:
+        if isinstance(row.get("iteration"), int) and row.get("wall_s") is not None:
             t = row["iteration"]
             if not seeds_in_turn:
                 walls.setdefault(t, float(row["wall_s"]))
@@ -322,21 +328,13 @@ def iteration_wall_times(run_dir: Path, seeds_in_turn: bool = False) -> list[flo
     return [walls[t] for t in sorted(walls)]
 
 
-def seed_iterations(run_dir: Path) -> int | None:
-    """How many (seed, iteration) rows metrics.jsonl holds (None without the file)."""
-    try:
-        lines = (run_dir / "metrics.jsonl").read_text().splitlines()
-    except OSError:
-        return None
-    return sum(1 for line in lines if line.strip())
-
-
 def summary_numbers(summary: dict, run_dir: Path) -> dict:
     """The table's numbers from one summary.json (and the per-iteration times of metrics.jsonl)."""
     its = [s for s in summary.get("iterations_to_success") or [] if s is not None]
     dicts = _finite(summary.get("dictionary_size"))
     rewards = _finite(summary.get("final_reward"))
-    walls = iteration_wall_times(run_dir, seeds_in_turn="seeds_run" in summary)
+    rows = metric_rows(run_dir)
+    walls = iteration_wall_times(run_dir, seeds_in_turn="seeds_run" in summary, rows=rows or [])
     features = summary.get("feature_count")
     if isinstance(features, list):
         features = _mean(features)
@@ -361,7 +359,7 @@ def summary_numbers(summary: dict, run_dir: Path) -> dict:
         # one entry per quantity in summary.json, so a seed-iteration may have two)
         "numerical_faults": len({(f.get("seed"), f.get("iteration"))
                                  for f in summary.get("numerical_faults") or []}),
-        "seed_iterations": seed_iterations(run_dir),
+        "seed_iterations": None if rows is None else len(rows),  # (seed, iteration) rows
     }
 
 

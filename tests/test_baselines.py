@@ -192,20 +192,15 @@ def test_unit_features_are_the_peak_features_with_a_rescaled_ridge(x64):
     """A constant feature scale is a ridge rescaled: DPP with "unit" features and sigma runs the
     iterations of "peak" features with sigma^2 times the centre diagonal D (weights / D, the
     same preferences, samples and metrics up to rounding)."""
+    d = DppLinearLearner(PlanarArm(2), LearnerConfig(**TINY_KDPP),
+                         AlgoConfig(feature_scale="peak"), dtype=jnp.float64).center_diagonal
     runs = {}
     for scale in ("peak", "unit"):
-        probe = DppLinearLearner(PlanarArm(2), LearnerConfig(**TINY_KDPP),
-                                 AlgoConfig(feature_scale="peak"), dtype=jnp.float64)
-        sigma = 0.05 * (np.sqrt(probe.center_diagonal) if scale == "peak" else 1.0)
+        sigma = 0.05 * (np.sqrt(d) if scale == "peak" else 1.0)
         cfg = LearnerConfig(**dict(TINY_KDPP, max_iterations=3, sigma=float(sigma)))
-        learner = DppLinearLearner(PlanarArm(2), cfg, AlgoConfig(feature_scale=scale),
-                                   dtype=jnp.float64)
-        step, state, out = jax.jit(learner.iteration), learner.init(), []
-        for t in range(3):
-            state, m = step(state, train_keys(1, t)[0])
-            out.append((state.weights, m))
-        runs[scale] = probe.center_diagonal, out
-    (d, peak), (_, unit) = runs["peak"], runs["unit"]
+        runs[scale] = seed0_iterations(DppLinearLearner(
+            PlanarArm(2), cfg, AlgoConfig(feature_scale=scale), dtype=jnp.float64), 3)
+    peak, unit = runs["peak"], runs["unit"]
     assert d > 2.0  # (1.77^2 at the 2-joint arm): the two runs' kernels really differ
     for (w0, m0), (w1, m1) in zip(peak, unit, strict=True):
         np.testing.assert_allclose(w0 * d, w1, rtol=1e-7, atol=1e-9 * np.abs(w1).max())
@@ -722,6 +717,16 @@ TINY_KDPP = dict(num_trajectories=3, steps_per_trajectory=8, test_steps=8, max_i
 ALGO = AlgoConfig(policy_iterations=2)
 
 
+def seed0_iterations(learner, iterations: int) -> list:
+    """``(weights, metrics)`` after each of ``iterations`` jitted iterations from ``init()``, with
+    kdpp-train's keys for seed 0 of one."""
+    step, state, out = jax.jit(learner.iteration), learner.init(), []
+    for t in range(iterations):
+        state, m = step(state, train_keys(1, t)[0])
+        out.append((state.weights, m))
+    return out
+
+
 def train_keys(seeds, t):
     """The keys kdpp-train uses for iteration t with ``seeds`` seeds and run.seed = 0."""
     seed_keys = jax.random.split(jax.random.PRNGKey(0), seeds)
@@ -864,11 +869,7 @@ def test_dpp_with_the_kept_factor_equals_refactoring(x64):
     for inc in (False, True):
         learner = DppLinearLearner(PlanarArm(2), cfg, AlgoConfig(incremental_factor=inc),
                                    dtype=jnp.float64)
-        step, state, out = jax.jit(learner.iteration), learner.init(), []
-        for t in range(4):
-            state, m = step(state, train_keys(1, t)[0])
-            out.append((state.weights, m))
-        runs[inc] = learner, out
+        runs[inc] = learner, seed0_iterations(learner, 4)
     (whole, want), (kept, got) = runs[False], runs[True]
     assert (whole.seed_batching, kept.seed_batching) == ("map", "sequential")
     n = cfg.store_capacity

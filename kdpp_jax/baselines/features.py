@@ -27,24 +27,24 @@ Conventions and decisions:
   actions, see :mod:`envs.arm`), where 3^N grid features over the codes would be both more numerous
   and a worse description of a set that is not a grid. ``"auto"`` picks grid for the product set,
   one-hot otherwise.
-* **Feature scale** (``feature_scale``). ``"peak"`` (the paper's bumps, each peaking at 1):
-  one dimension's diagonal ``g_i(u, u) = sum_k phi_k(u)^2`` is about 1.77 inside the range (1.39
-  at its ends), so ``k(x, x)`` grows as about 1.77^d (:func:`grid_center_diagonal`): 90 at the
-  4-DOF arm (with its action RBFs), 306 at 10, 2.9e5 at 20 (22 grid dimensions with the
-  task-space pair), 2.8e10 at 40 and 2.3e25 at 100. A ridge ``sigma^2 = 1e-4`` is then 3.6e-15
-  (40 DOF) and 4.4e-30 (100 DOF) of the diagonal, at or below float64 rounding: repeated or
-  nearly repeated samples (the arm's zero action, its joint limits) make ``K + sigma^2 I``
-  numerically singular and DPP's Cholesky fails (measured on an H200: the 100-DOF arm's solve
-  failed in all but one iteration of each seed, the 40-DOF arm's in nearly every one from the
-  5th-10th on; docs/results.md). ``"unit"`` divides each dimension's bumps by the square root of ``g_i`` at
-  the dimension's midpoint, so the feature vector at the grid's centre has norm 1 and ``k(x, x)``
-  is at most about 1 everywhere (less towards the range's ends), the scale of KDPP's Gaussian
-  kernel: the same ridge then regularises as much, relative to the data, as in KDPP. A constant
-  scale of the features is a rescaled ridge (``K -> c K`` with ``sigma^2 -> c sigma^2`` fits the
-  same function; tested), so ``"unit"`` changes the regulariser's strength relative to the data,
-  not the function class. ``"peak"`` stays the default (the paper's features; the 4-20 DOF rows
-  ran with it); the 40 and 100-DOF configs set ``"unit"``, and :func:`ridge_resolution` gives the
-  learners' warning where it is needed.
+* **Feature scale** (``feature_scale``). ``"peak"`` (the paper's bumps, each peaking at 1): one
+  dimension's diagonal ``g_i(u, u) = sum_k phi_k(u)^2`` is about 1.77 inside the range (1.39 at its
+  ends), so ``k(x, x)`` grows as about 1.77^d (:func:`grid_center_diagonal`): 90 at the 4-DOF arm
+  (with its action RBFs), 306 at 10, 2.9e5 at 20 (22 grid dimensions with the task-space pair),
+  2.8e10 at 40 and 2.3e25 at 100. A ridge ``sigma^2 = 1e-4`` is then 3.6e-15 (40 DOF) and 4.4e-30
+  (100 DOF) of the diagonal, at or below float64 rounding: repeated or nearly repeated samples (the
+  arm's zero action, its joint limits) make ``K + sigma^2 I`` numerically singular and DPP's
+  Cholesky fails (measured on an H200: the 100-DOF arm's solve failed in all but one iteration of
+  each seed, the 40-DOF arm's in nearly every one from the 5th-10th on; docs/results.md).
+  ``"unit"`` divides each dimension's bumps by the square root of ``g_i`` at the dimension's
+  midpoint, so the feature vector at the grid's centre has norm 1 and ``k(x, x)`` is at most about
+  1 everywhere (less towards the range's ends), the scale of KDPP's Gaussian kernel: the same ridge
+  then regularises as much, relative to the data, as in KDPP. A constant scale of the features is a
+  rescaled ridge (``K -> c K`` with ``sigma^2 -> c sigma^2`` fits the same function; tested), so
+  ``"unit"`` changes the regulariser's strength relative to the data, not the function class.
+  ``"peak"`` stays the default (the paper's features; the 4-20 DOF rows ran with it); the 40 and
+  100-DOF configs set ``"unit"``, and :func:`ridge_resolution` gives the learners' warning where it
+  is needed.
 * Because actions are discrete, the action factor is a ``(|A|, |A|)`` table ``K_A`` over the action
   set, looked up by action index: ``k([s, a], [s', a']) = K_s(s, s') K_A[a, a']``.
 * The all-action preferences factor like KDPP's (:mod:`kdpp_jax.preferences`): with dual weights c
@@ -111,21 +111,24 @@ def rbf_grid(low, high, dim: int, num_centers: int, dtype=jnp.float32,
     width = (high - low) / (num_centers - 1)
     if feature_scale == "peak":
         return RbfGrid(jnp.asarray(centers, dtype), jnp.asarray(width, dtype))
-    mid = 0.5 * (low + high)
-    diag = np.sum(np.exp(-np.square((mid[:, None] - centers) / width[:, None])), axis=1)
     return RbfGrid(jnp.asarray(centers, dtype), jnp.asarray(width, dtype),
-                   jnp.asarray(1.0 / np.sqrt(diag), dtype))
+                   jnp.asarray(1.0 / np.sqrt(_midpoint_diagonal(centers, width)), dtype))
+
+
+def _midpoint_diagonal(centers, width) -> np.ndarray:
+    """Each dimension's peak-bump ``g_i(m, m) = sum_k phi_k(m)^2`` at its midpoint m (the mean of
+    its end centres), float64 numpy, ``(d, K), (d,) -> (d,)``."""
+    centers = np.asarray(centers, np.float64)
+    width = np.asarray(width, np.float64)
+    mid = 0.5 * (centers[:, :1] + centers[:, -1:])
+    return np.sum(np.exp(-np.square((mid - centers) / width[:, None])), axis=1)
 
 
 def grid_center_diagonal(grid: RbfGrid) -> float:
     """``k(x_c, x_c)`` at the grid's centre x_c (each dimension's midpoint), a Python float
     computed in float64 (2.3e25 at 102 dimensions of the paper's bumps; 1 with the unit scale)."""
-    centers = np.asarray(grid.centers, np.float64)
-    width = np.asarray(grid.width, np.float64)
     scale = 1.0 if grid.scale is None else np.asarray(grid.scale, np.float64)
-    mid = 0.5 * (centers[:, :1] + centers[:, -1:])
-    diag = np.sum(np.exp(-np.square((mid - centers) / width[:, None])), axis=1) * np.square(scale)
-    return float(np.prod(diag))
+    return float(np.prod(_midpoint_diagonal(grid.centers, grid.width) * np.square(scale)))
 
 
 def ridge_resolution(ridge: float, diagonal: float, dtype) -> str | None:

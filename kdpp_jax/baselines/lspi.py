@@ -187,8 +187,7 @@ def bellman_residual_sums(store: SampleStore, q_fn: Callable, gamma, chunk_size:
         obs, act, rew, nxt, valid = store_chunk(store, i, chunk_size)
         q_s = q_fn(obs)
         q_sa = jnp.take_along_axis(q_s, act[:, None], axis=1)[:, 0]
-        q_next = (q_fn(nxt) if next_piece is None
-                  else next_state_values(obs, nxt, valid, q_s, q_fn, next_piece))
+        q_next = next_state_values(obs, nxt, valid, q_s, q_fn, next_piece)
         b = rew + gamma * jnp.max(q_next, axis=-1)
         b, q_sa = jnp.where(valid, b, 0.0), jnp.where(valid, q_sa, 0.0)
         return i + 1, target_sq + b @ b, residual_sq + jnp.sum(jnp.square(q_sa - b))
