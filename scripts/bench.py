@@ -30,6 +30,8 @@ Parts (all side by side on the same device, whose name heads the output):
 
 A figure is a median over repeats after a warm-up call (compilation is reported apart). The size
 grid is in ``SIZES``; ``--quick`` shrinks everything to run on a laptop CPU in about a minute.
+Stopped by SIGTERM (``timeout``) or Ctrl-C, the run writes the rows measured by then to the JSON
+with ``"partial": true`` and exits with 143 (130 for Ctrl-C).
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ import argparse
 import functools
 import json
 import math
+import signal
 import subprocess
 import sys
 import time
@@ -59,6 +62,23 @@ SIZES = [
 ]
 QUICK_SIZES = [("hand-small", 500, 625, 360, 24, 12), ("scale-small", 4_000, 41, 1_000, 24, 12)]
 PRECISIONS = ("highest", "high", "default")
+
+#: every part's rows in the order measured: each ``bench_*`` appends to the list
+#: :func:`part_rows` gave it, so a run stopped at its time limit writes what it measured
+_MEASURED: list[list[dict]] = []
+
+
+def part_rows() -> list[dict]:
+    """A new part's row list, registered in ``_MEASURED`` (returned by the part when done)."""
+    rows: list[dict] = []
+    _MEASURED.append(rows)
+    return rows
+
+
+class Stopped(BaseException):
+    """SIGTERM (what ``timeout`` sends at a time limit) or SIGINT during the benchmarks; a
+    ``BaseException``, so that the parts' ``except Exception`` (a kernel that does not compile)
+    let it through."""
 
 
 @functools.lru_cache(maxsize=None)
@@ -175,7 +195,7 @@ def bench_preferences(sizes, ceilings, quick: bool) -> list[dict]:
         return fused_agrees(dtype)
 
     params = KernelParams(4.0, 4.0)  # wide enough that the kernel is not ~0 in 24 dimensions
-    rows = []
+    rows = part_rows()
     for name, n, a, m, ds, da in sizes:
         chunk = min(n, 2048 if m > 5000 else 5000)
         check = min(n, 512)  # rows compared against float64
@@ -347,7 +367,7 @@ def bench_update(quick: bool) -> list[dict]:
     from kdpp_jax.samples import append_samples
 
     sigma = 0.01
-    rows, results = [], {}
+    rows, results = part_rows(), {}
     inputs64 = build_update_inputs(jnp.float64, quick)
     # a non-trivial alpha: one regression from alpha = 0
     x = inputs64
@@ -529,7 +549,7 @@ def bench_linalg(quick: bool, names=None) -> list[dict]:
     from kdpp_jax.kernels import FLOAT32_ALGORITHMS
     from kdpp_jax.linalg import SOLVE_BLOCK, blocked_cholesky, blocked_lower_solve
 
-    rows = []
+    rows = part_rows()
     variants = [("float64", "highest"), ("float32", "highest")] + [
         ("float32", p) for p in bench_precisions() if p in FLOAT32_ALGORITHMS]
     sizes = QUICK_LINALG_SIZES if quick else LINALG_SIZES
@@ -596,7 +616,7 @@ def bench_klspi(quick: bool, names=None) -> list[dict]:
 
     ds, chunk = 10, 2048 if not quick else 256
     codes64 = np.concatenate([np.zeros((1, ds)), np.eye(ds), -np.eye(ds)])
-    rows = []
+    rows = part_rows()
     sizes = QUICK_KLSPI_SIZES if quick else KLSPI_SIZES
     if names:
         sizes = [v for v in KLSPI_SIZES + QUICK_KLSPI_SIZES if v[0] in names]
@@ -685,7 +705,7 @@ def bench_dpp(quick: bool) -> list[dict]:
     from kdpp_jax.learner import LearnerConfig
     from kdpp_jax.train import compiled_bytes
 
-    rows = []
+    rows = part_rows()
     for t_max in QUICK_DPP_ITERATIONS if quick else DPP_ITERATIONS:
         cfg = LearnerConfig(num_trajectories=20, steps_per_trajectory=50, test_steps=50,
                             max_iterations=t_max, chunk_size=256 if quick else 2048)
@@ -811,7 +831,7 @@ def bench_scale(quick: bool) -> list[dict]:
     h, params = state.hyper, x["params"]
     stats = getattr(jax.devices()[0], "memory_stats", lambda: None)
     gram_fn = jax.jit(learner.full_gram)
-    rows = []
+    rows = part_rows()
 
     def row(part, f, args, once=False):
         if once:  # one call, compilation included (it is seconds against a sub-second compile)
@@ -851,7 +871,7 @@ def bench_scale(quick: bool) -> list[dict]:
 # end to end
 
 def bench_e2e(configs, seeds_list, extra_sets, out_root: Path) -> list[dict]:
-    rows = []
+    rows = part_rows()
     for config in configs:
         for seeds in seeds_list:
             out = out_root / f"e2e-{Path(config).stem}-{seeds}"
@@ -898,7 +918,7 @@ def bench_seeds(configs, seeds_list, iterations: int, extra_sets) -> list[dict]:
     from kdpp_jax.config import load_config
     from kdpp_jax.train import build_learner, seed_batched, stack_states
 
-    rows = []
+    rows = part_rows()
     for config in configs:
         path = ROOT / config if not Path(config).is_absolute() else config
         sets = list(extra_sets.get(Path(config).stem, []))
@@ -1067,7 +1087,41 @@ def main(argv=None) -> int:
 
     device = device_description()
     print(f"benchmarks on {device}", file=sys.stderr, flush=True)
-    rows, ceilings = [], {}
+    out = Path(args.json)
+    ceilings = {}
+    _MEASURED.clear()  # this run's rows only (main called twice in one process)
+
+    def write(partial: bool):
+        out.parent.mkdir(parents=True, exist_ok=True)
+        rows = [r for part in _MEASURED for r in part]
+        out.write_text(json.dumps({"device": device, "jax": jax.__version__, "ceilings": ceilings,
+                                   "rows": rows, "argv": sys.argv[1:], "partial": partial},
+                                  indent=1) + "\n")
+        return rows
+
+    def on_signal(signum, frame):
+        raise Stopped(signal.Signals(signum).name)
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        ceilings.update(run_parts(args, parts))
+    except Stopped as e:
+        rows = write(partial=True)
+        print(f"\nstopped by {e} in the middle of the run: wrote the {len(rows)} rows measured "
+              f"by then to {out} (\"partial\": true)", file=sys.stderr)
+        return 128 + signal.SIGTERM if str(e) == "SIGTERM" else 130
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+    rows = write(partial=False)
+    print_tables(device, ceilings, rows)
+    print(f"\nwrote {out}", file=sys.stderr)
+    return 0
+
+
+def run_parts(args, parts) -> dict:
+    """Runs the chosen parts in order (their rows land in ``_MEASURED``); returns the ceilings."""
+    ceilings = {}
     if parts & {"ceilings", "prefs"}:
         ceilings = measure_ceilings(args.quick)
         print(f"  ceilings {ceilings}", file=sys.stderr, flush=True)
@@ -1075,21 +1129,21 @@ def main(argv=None) -> int:
         sizes = QUICK_SIZES if args.quick else SIZES
         if args.sizes:
             sizes = [s for s in SIZES + QUICK_SIZES if s[0] in args.sizes.split(",")]
-        rows += bench_preferences(sizes, ceilings, args.quick)
+        bench_preferences(sizes, ceilings, args.quick)
     if "update" in parts:
-        rows += bench_update(args.quick)
+        bench_update(args.quick)
     if "linalg" in parts:
-        rows += bench_linalg(args.quick, args.sizes.split(",") if args.sizes else None)
+        bench_linalg(args.quick, args.sizes.split(",") if args.sizes else None)
     if "klspi" in parts:
-        rows += bench_klspi(args.quick, args.sizes.split(",") if args.sizes else None)
+        bench_klspi(args.quick, args.sizes.split(",") if args.sizes else None)
     if "scale" in parts:
-        rows += bench_scale(args.quick)
+        bench_scale(args.quick)
     if "dpp" in parts:
-        rows += bench_dpp(args.quick)
+        bench_dpp(args.quick)
     if "envs" in parts:
         import bench_envs
 
-        rows += bench_envs.run(quick=args.quick)
+        part_rows().extend(bench_envs.run(quick=args.quick))
     sets = {}
     for item in args.e2e_set:
         name, _, s = item.partition(":")
@@ -1099,17 +1153,11 @@ def main(argv=None) -> int:
             sets.setdefault(name, []).extend(["kdpp.max_iterations=2"])
     seeds_list = [int(s) for s in args.e2e_seeds.split(",")]
     if "seeds" in parts:
-        rows += bench_seeds(args.e2e_configs.split(","), seeds_list,
-                            2 if args.quick else args.seeds_iterations, sets)
+        bench_seeds(args.e2e_configs.split(","), seeds_list,
+                    2 if args.quick else args.seeds_iterations, sets)
     if "e2e" in parts:
-        rows += bench_e2e(args.e2e_configs.split(","), seeds_list, sets, ROOT / "runs" / "bench")
-    print_tables(device, ceilings, rows)
-    out = Path(args.json)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"device": device, "jax": jax.__version__, "ceilings": ceilings,
-                               "rows": rows, "argv": sys.argv[1:]}, indent=1) + "\n")
-    print(f"\nwrote {out}", file=sys.stderr)
-    return 0
+        bench_e2e(args.e2e_configs.split(","), seeds_list, sets, ROOT / "runs" / "bench")
+    return ceilings
 
 
 if __name__ == "__main__":

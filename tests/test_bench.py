@@ -250,3 +250,31 @@ def test_dpp_bench_rows(x64):
     assert all(r["solve_ok"] and r["seconds"] > 0 for r in rows)
     assert kept["rel_diff_vs_refactor"] < 1e-8
     assert kept["speedup_vs_refactor"] == ref["seconds"] / kept["seconds"]
+
+
+def test_bench_stopped_by_sigterm_writes_the_rows_measured(tmp_path):
+    """``timeout`` ends a long GPU call with SIGTERM: the JSON then holds every row printed so far
+    (marked partial) instead of nothing."""
+    import json
+    import signal
+    import subprocess
+    import time
+
+    out = tmp_path / "bench.json"
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "scripts" / "bench.py"), "--quick", "--parts", "linalg",
+         "--json", str(out)], stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    printed = 0
+    deadline = time.monotonic() + 300
+    for line in proc.stderr:  # stop it once two rows are printed, well before the part ends
+        printed += line.lstrip().startswith("linalg ")
+        if printed == 2 or time.monotonic() > deadline:
+            proc.send_signal(signal.SIGTERM)
+            break
+    rest = proc.stderr.read()
+    assert proc.wait(timeout=120) == 128 + signal.SIGTERM, rest
+    printed += sum(line.lstrip().startswith("linalg ") for line in rest.splitlines())
+    data = json.loads(out.read_text())
+    assert data["partial"] is True and "stopped by SIGTERM" in rest
+    assert 2 <= len(data["rows"]) == printed  # each printed row is in the file, no more
+    assert all(r["bench"] == "linalg" and r["seconds"] > 0 for r in data["rows"])
