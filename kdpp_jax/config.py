@@ -51,6 +51,12 @@ class RunConfig:
     #: the form of the Cholesky factorisation of the learner's M x M system: "xla" (one call) or
     #: "blocked" (matmuls and small diagonal factors); see kdpp_jax.linalg (KDPP only)
     cholesky: str = "xla"
+    #: new dictionary points per step of the kept ``P P^T``'s update (float64 KDPP,
+    #: :func:`kdpp_jax.gram.extend_gram`): each step costs two triangular solves against the
+    #: C x C factor whatever its width, so a GPU, where such a solve's time barely grows with its
+    #: columns, may want fewer, wider steps (docs/performance.md, "The kept P P^T's block");
+    #: any value gives the same G up to rounding (tested). KDPP only
+    gram_block: int = 128
     #: run the whole learner in float64 (default; see README "Numerics": in float32 the whitened
     #: solve and the ALD test lose the accuracy the DPP recursion needs on CPU)
     x64: bool = True
@@ -221,8 +227,9 @@ def _check_range(cfg: Config) -> None:
          "must be one of " + ", ".join(map(repr, TRIANGULAR_SOLVES)))
     need(r.cholesky in CHOLESKY_FORMS, "run.cholesky",
          "must be one of " + ", ".join(map(repr, CHOLESKY_FORMS)))
-    for key in ("triangular_solve", "cholesky"):
-        if getattr(r, key) != "xla" and a.name != "kdpp":
+    need(r.gram_block >= 1, "run.gram_block", "must be >= 1")
+    for key, default in (("triangular_solve", "xla"), ("cholesky", "xla"), ("gram_block", 128)):
+        if getattr(r, key) != default and a.name != "kdpp":
             raise ConfigError(f"run.{key} = {getattr(r, key)!r} applies to KDPP only "
                               f"(algo.name = {a.name!r})")
     if k.explore_schedule != "constant" and a.name in ("lspi", "klspi"):

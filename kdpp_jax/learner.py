@@ -31,6 +31,7 @@ from kdpp_jax.blocks import dictionary_block_sizes, on_leading_block
 from kdpp_jax.dictionary import Dictionary, empty_dictionary, grow_dictionary, leading_slots
 from kdpp_jax.dpp import boltzmann_entropy, dpp_target, entropy_sample
 from kdpp_jax.gram import (
+    GRAM_BLOCK,
     extend_gram,
     fold_chunks,
     masked_action_gram,
@@ -263,13 +264,18 @@ class Learner:
     """
 
     def __init__(self, env: Any, config: LearnerConfig, precision=HIGHEST, dtype=jnp.float32,
-                 mesh=None, solve: str = "xla", factor: str = "xla", num_block_sizes: int = 8):
+                 mesh=None, solve: str = "xla", factor: str = "xla", num_block_sizes: int = 8,
+                 gram_block: int = GRAM_BLOCK):
         self.env = env
         self.config = config
         self.precision = precision
         uses_blocked(precision, solve)  # checks the name
         #: the form of the wide triangular solves against the factor (:mod:`kdpp_jax.linalg`)
         self.solve = solve
+        #: new dictionary points per step of the kept ``P P^T``'s update (``run.gram_block``)
+        self.gram_block = int(gram_block)
+        if self.gram_block < 1:
+            raise ValueError(f"gram_block must be >= 1, got {gram_block}")
         #: the form of the M x M system's Cholesky factorisation (:func:`kdpp_jax.linalg.cholesky`)
         self.factor = check_cholesky_form(factor)
         self.dtype = jnp.dtype(dtype)
@@ -393,8 +399,8 @@ class Learner:
         knm = sample_kernel(d0, ka, local.obs, local.action, ok, params, self.precision)
         gram = gram + self._sum(whitened_gram(d0.chol, knm, self.precision, self.solve))
         return extend_gram(gram, d1, d0.count, self._local_store(store), self.action_codes, params,
-                           self.config.chunk_size, self.precision, sum_fn=self._sum,
-                           solve=self.solve)
+                           self.config.chunk_size, self.precision, block=self.gram_block,
+                           sum_fn=self._sum, solve=self.solve)
 
     def regression(self, state: LearnerState, d: Dictionary, samples: SampleStore,
                    local: Transitions, stored):
@@ -603,5 +609,6 @@ def data_mesh(devices: int | None = None):
 
 def make_learner(env: Any, config: LearnerConfig, precision=HIGHEST, dtype=jnp.float32,
                  mesh=None, solve: str = "xla", factor: str = "xla",
-                 num_block_sizes: int = 8) -> Learner:
-    return Learner(env, config, precision, dtype, mesh, solve, factor, num_block_sizes)
+                 num_block_sizes: int = 8, gram_block: int = GRAM_BLOCK) -> Learner:
+    return Learner(env, config, precision, dtype, mesh, solve, factor, num_block_sizes,
+                   gram_block)

@@ -357,7 +357,8 @@ def build_learner(cfg: Config):
     if name == "kdpp":
         return make_learner(build_env(cfg), cfg.kdpp, precision, dtype, mesh=build_mesh(cfg),
                             solve=cfg.run.triangular_solve, factor=cfg.run.cholesky,
-                            num_block_sizes=cfg.algo.num_block_sizes)
+                            num_block_sizes=cfg.algo.num_block_sizes,
+                            gram_block=cfg.run.gram_block)
     from kdpp_jax.baselines import make_baseline
 
     if build_mesh(cfg) is not None:

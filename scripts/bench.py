@@ -326,10 +326,11 @@ def build_update_inputs(dtype, quick: bool):
     return dict(out, **update_learner(out, dtype))
 
 
-def update_learner(x, dtype, precision="highest", solve="xla"):
+def update_learner(x, dtype, precision="highest", solve="xla", gram_block=None):
     """The learner (matmuls at ``precision``, a name of ``kdpp_jax.kernels.MATMUL_PRECISIONS``;
-    triangular solves and the system's factorisation in the form ``solve``, ``kdpp_jax.linalg``)
-    and its state for ``build_update_inputs``'s data cast to ``dtype``."""
+    triangular solves and the system's factorisation in the form ``solve``, ``kdpp_jax.linalg``;
+    ``gram_block`` new points per step of the kept ``P P^T``'s update, None: the default) and its
+    state for ``build_update_inputs``'s data cast to ``dtype``."""
     import types
 
     import jax
@@ -343,8 +344,10 @@ def update_learner(x, dtype, precision="highest", solve="xla"):
 
     codes = cast(x["codes"])
     env = types.SimpleNamespace(action_codes=codes, observation_size=x["d"].states.shape[1])
+    from kdpp_jax.gram import GRAM_BLOCK
+
     learner = make_learner(env, x["config"], precision_of(precision), dtype=dtype, solve=solve,
-                           factor=solve)
+                           factor=solve, gram_block=gram_block or GRAM_BLOCK)
     state = learner.init()._replace(dictionary=cast(x["d"]), samples=cast(x["store"]),
                                     gram=cast(x["gram"]))
     return dict(learner=learner, state=state, new=cast(x["new"]))
@@ -378,13 +381,17 @@ def bench_update(quick: bool) -> list[dict]:
     alpha64, _ = solve_dual_weights(x["state"].dictionary.chol, eqs, sigma)
     from kdpp_jax.kernels import FLOAT32_ALGORITHMS
 
-    variants = [(dt, "highest", sv) for dt in (jnp.float64, jnp.float32)
-                for sv in ("xla", "blocked")] + [
-        (jnp.float32, p, "blocked") for p in bench_precisions() if p in FLOAT32_ALGORITHMS]
-    for dtype, prec, tri in variants:
+    # float64 also with the kept P P^T updated 512 new points per step (run.gram_block): one step
+    # for the hand's 346 new points instead of three, 3 triangular solves against the factor
+    # instead of 7 (docs/performance.md, "The kept P P^T's block")
+    variants = [(dt, "highest", sv, None) for dt in (jnp.float64, jnp.float32)
+                for sv in ("xla", "blocked")] + [(jnp.float64, "highest", "xla", 512)] + [
+        (jnp.float32, p, "blocked", None) for p in bench_precisions() if p in FLOAT32_ALGORITHMS]
+    for dtype, prec, tri, gram_block in variants:
         name = jnp.dtype(dtype).name + ("" if prec == "highest" else f" {prec}") + (
-            " blocked" if tri == "blocked" and prec == "highest" else "")
-        x = dict(inputs64, **update_learner(inputs64, dtype, prec, tri))
+            " blocked" if tri == "blocked" and prec == "highest" else "") + (
+            f" gram {gram_block}" if gram_block else "")
+        x = dict(inputs64, **update_learner(inputs64, dtype, prec, tri, gram_block))
         learner, new = x["learner"], x["new"]
         state = x["state"]._replace(alpha=alpha64.astype(dtype))
         h, params = state.hyper, x["params"]
@@ -449,8 +456,8 @@ def bench_update(quick: bool) -> list[dict]:
         for part, (f, args) in parts.items():
             t, first = timeit(f, *args, repeats=10, budget_s=20.0)
             rows.append(dict(bench="update", dtype=jnp.dtype(dtype).name, precision=prec,
-                             solve=tri, part=part, seconds=t, first_call_s=first,
-                             **x["sizes"]))
+                             solve=tri, gram_block=learner.gram_block, part=part, seconds=t,
+                             first_call_s=first, **x["sizes"]))
             print(f"  update {name:16s} {part:40s} {t * 1e3:9.2f} ms", file=sys.stderr,
                   flush=True)
         new_alpha, gram, count, added = update_jit(state, new)
@@ -989,14 +996,16 @@ def print_tables(device, ceilings, rows):
         s = upd[0]
         print(f"\nlearning update, N = {s['n']} stored samples, M = {s['m']} dictionary points "
               f"(capacity {s['capacity']}), {s['b']} candidates, |A| = {s['actions']}")
-        cols = list(dict.fromkeys((r["dtype"], r["precision"], r["solve"]) for r in upd))
+        def column(r):
+            return r["dtype"], r["precision"], r["solve"], r.get("gram_block", 128)
+
+        cols = list(dict.fromkeys(column(r) for r in upd))
         print("\n| part | " + " | ".join(
             d + ("" if p == "highest" else f" {p}") + (" blocked" if v == "blocked" else "")
-            + " (ms)" for d, p, v in cols) + " |")
+            + ("" if g == 128 else f" gram {g}") + " (ms)" for d, p, v, g in cols) + " |")
         print("|---" * (len(cols) + 1) + "|")
         for part in dict.fromkeys(r["part"] for r in upd):
-            t = {(r["dtype"], r["precision"], r["solve"]): r["seconds"] for r in upd
-                 if r["part"] == part}
+            t = {column(r): r["seconds"] for r in upd if r["part"] == part}
             print(f"| {part} | " + " | ".join(f"{t.get(c, math.nan) * 1e3:.2f}" for c in cols)
                   + " |")
     for r in rows:

@@ -57,6 +57,7 @@ def test_shipped_configs_are_valid(configs):
                                    "run.x64 = false"),
         ("run.triangular_solve='cublas'", "run.triangular_solve must be one of 'xla', 'blocked'"),
         ("run.cholesky='potrf'", "run.cholesky must be one of 'xla', 'blocked'"),
+        ("run.gram_block=0", "run.gram_block must be >= 1"),
         ("algo.jitter_tries=-1", "algo.jitter_tries must lie in [0, 20]"),
         ("algo.incremental_factor=true", "algo.incremental_factor applies to DPP only"),
         ("algo.feature_scale='max'", "algo.feature_scale must be 'peak' or 'unit'"),
@@ -156,12 +157,14 @@ def test_blocked_solves_are_for_kdpp_only(tmp_path):
         load_config(write(tmp_path, TINY), ["run.triangular_solve='blocked'", "algo.name='klspi'"])
     with pytest.raises(ConfigError, match="run.cholesky = 'blocked' applies to KDPP only"):
         load_config(write(tmp_path, TINY), ["run.cholesky='blocked'", "algo.name='dpp'"])
+    with pytest.raises(ConfigError, match="run.gram_block = 512 applies to KDPP only"):
+        load_config(write(tmp_path, TINY), ["run.gram_block=512", "algo.name='dpp'"])
     cfg = load_config(write(tmp_path, TINY), ["run.triangular_solve='blocked'",
-                                              "run.cholesky='blocked'"])
+                                              "run.cholesky='blocked'", "run.gram_block=512"])
     from kdpp_jax.train import build_learner
 
     learner = build_learner(cfg)
-    assert (learner.solve, learner.factor) == ("blocked", "blocked")
+    assert (learner.solve, learner.factor, learner.gram_block) == ("blocked", "blocked", 512)
 
 
 def test_kept_factor_is_dpp_in_float64_only(tmp_path):

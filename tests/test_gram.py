@@ -7,7 +7,7 @@ import pytest
 from conftest import jit_grow, np_product_gram
 
 from kdpp_jax.dictionary import empty_dictionary
-from kdpp_jax.gram import extend_gram, stored_gram
+from kdpp_jax.gram import GRAM_BLOCK, extend_gram, stored_gram
 from kdpp_jax.kernels import KernelParams
 from kdpp_jax.rollout import Transitions
 from kdpp_jax.samples import append_samples, empty_store
@@ -65,22 +65,46 @@ def test_extended_gram_matches_recomputation(x64, rng, capacity, block):
     assert int(d.count) == capacity or capacity == 120
 
 
-def test_learner_keeps_the_recomputed_gram(x64):
-    """After a few iterations the learner's kept P P^T is the recomputation."""
+def _learner_after_iterations(gram_block, iterations=4):
     from envs.arm import PlanarArm
     from kdpp_jax.learner import LearnerConfig, make_learner
 
     cfg = LearnerConfig(num_trajectories=4, steps_per_trajectory=12, test_steps=12,
-                        max_iterations=4, dictionary_capacity=160, chunk_size=32,
+                        max_iterations=iterations, dictionary_capacity=160, chunk_size=32,
                         state_length_scale=1.0)
-    learner = make_learner(PlanarArm(3), cfg, dtype=jnp.float64)
+    learner = make_learner(PlanarArm(3), cfg, dtype=jnp.float64, gram_block=gram_block)
     assert learner.incremental_gram
     step = jax.jit(learner.iteration)
-    state = learner.init()
-    for t in range(4):
+    state, added = learner.init(), []
+    for t in range(iterations):
         state, m = step(state, jax.random.PRNGKey(t))
         assert bool(m["solve_ok"]) and not bool(m["state_kept"])
+        added.append(int(m["dictionary_added"]))
+    return learner, state, added
+
+
+@pytest.mark.parametrize("gram_block", [8, GRAM_BLOCK, 512])
+def test_learner_keeps_the_recomputed_gram(x64, gram_block):
+    """After a few iterations the learner's kept P P^T is the recomputation, whatever the number
+    of new points per step of its update (``run.gram_block``: 8 makes several steps per
+    iteration, 512 one step wider than the dictionary's capacity of 160)."""
+    learner, state, added = _learner_after_iterations(gram_block)
     full = learner.full_gram(state)
     assert int(state.dictionary.count) > 20
+    assert max(added) > 8  # 8: several update steps in some iteration
     np.testing.assert_allclose(state.gram, full, rtol=0, atol=1e-10 * float(jnp.abs(full).max()))
+
+
+def test_gram_block_changes_rounding_only(x64):
+    """The same iterations with 8 and 512 new points per update step: the same dictionary, the
+    same kept G and the same preferences at the stored states up to rounding (alpha itself, the
+    dual weights of an ill-conditioned system, amplifies G's rounding: 4e-4 relative here)."""
+    learner, a, _ = _learner_after_iterations(8)
+    _, b, _ = _learner_after_iterations(512)
+    assert int(a.dictionary.count) == int(b.dictionary.count)
+    np.testing.assert_allclose(a.gram, b.gram, rtol=0, atol=1e-11 * float(jnp.abs(a.gram).max()))
+    states = a.samples.obs[:int(a.samples.count)]
+    psi_a, psi_b = (learner.preferences_fn(s.dictionary, s.alpha, s.hyper.kernel)(states)
+                    for s in (a, b))
+    np.testing.assert_allclose(psi_a, psi_b, rtol=0, atol=1e-6 * float(jnp.abs(psi_a).max()))
 
