@@ -26,6 +26,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
+from kdpp_jax.gram import GRAM_BLOCK
 from kdpp_jax.kernels import FLOAT32_ALGORITHMS, MATMUL_PRECISIONS
 from kdpp_jax.learner import LearnerConfig
 from kdpp_jax.linalg import CHOLESKY_FORMS, TRIANGULAR_SOLVES
@@ -55,8 +56,9 @@ class RunConfig:
     #: :func:`kdpp_jax.gram.extend_gram`): each step costs two triangular solves against the
     #: C x C factor whatever its width, so a GPU, where such a solve's time barely grows with its
     #: columns, may want fewer, wider steps (docs/performance.md, "The kept P P^T's block");
-    #: any value gives the same G up to rounding (tested). KDPP only
-    gram_block: int = 128
+    #: any value gives the same G up to rounding (tested); above the dictionary's capacity it
+    #: acts as the capacity. KDPP in float64 only (float32 recomputes the normal equations)
+    gram_block: int = GRAM_BLOCK
     #: run the whole learner in float64 (default; see README "Numerics": in float32 the whitened
     #: solve and the ALD test lose the accuracy the DPP recursion needs on CPU)
     x64: bool = True
@@ -228,10 +230,15 @@ def _check_range(cfg: Config) -> None:
     need(r.cholesky in CHOLESKY_FORMS, "run.cholesky",
          "must be one of " + ", ".join(map(repr, CHOLESKY_FORMS)))
     need(r.gram_block >= 1, "run.gram_block", "must be >= 1")
-    for key, default in (("triangular_solve", "xla"), ("cholesky", "xla"), ("gram_block", 128)):
+    for key, default in (("triangular_solve", "xla"), ("cholesky", "xla"),
+                         ("gram_block", GRAM_BLOCK)):
         if getattr(r, key) != default and a.name != "kdpp":
             raise ConfigError(f"run.{key} = {getattr(r, key)!r} applies to KDPP only "
                               f"(algo.name = {a.name!r})")
+    if r.gram_block != GRAM_BLOCK and not r.x64:
+        raise ConfigError(f"run.gram_block = {r.gram_block} applies to float64 runs only "
+                          "(run.x64 = true): float32 recomputes the normal equations instead of "
+                          "keeping P P^T")
     if k.explore_schedule != "constant" and a.name in ("lspi", "klspi"):
         # their soft-max is on Q, whose scale does not grow with t as Psi's does
         raise ConfigError(f"kdpp.explore_schedule = {k.explore_schedule!r} applies to the DPP "

@@ -272,10 +272,11 @@ class Learner:
         uses_blocked(precision, solve)  # checks the name
         #: the form of the wide triangular solves against the factor (:mod:`kdpp_jax.linalg`)
         self.solve = solve
-        #: new dictionary points per step of the kept ``P P^T``'s update (``run.gram_block``)
-        self.gram_block = int(gram_block)
-        if self.gram_block < 1:
+        #: new dictionary points per step of the kept ``P P^T``'s update (``run.gram_block``), at
+        #: most the capacity (a wider step only pads its blocks)
+        if int(gram_block) < 1:
             raise ValueError(f"gram_block must be >= 1, got {gram_block}")
+        self.gram_block = min(int(gram_block), config.dictionary_capacity)
         #: the form of the M x M system's Cholesky factorisation (:func:`kdpp_jax.linalg.cholesky`)
         self.factor = check_cholesky_form(factor)
         self.dtype = jnp.dtype(dtype)

@@ -31,7 +31,8 @@ Parts (all side by side on the same device, whose name heads the output):
 A figure is a median over repeats after a warm-up call (compilation is reported apart). The size
 grid is in ``SIZES``; ``--quick`` shrinks everything to run on a laptop CPU in about a minute.
 Stopped by SIGTERM (``timeout``) or Ctrl-C, the run writes the rows measured by then to the JSON
-with ``"partial": true`` and exits with 143 (130 for Ctrl-C).
+with ``"partial": true`` and exits with 143 (130 for Ctrl-C); the ``envs`` part's rows count only
+once the part is done.
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ import argparse
 import functools
 import json
 import math
+import os
 import signal
 import subprocess
 import sys
@@ -77,8 +79,9 @@ def part_rows() -> list[dict]:
 
 class Stopped(BaseException):
     """SIGTERM (what ``timeout`` sends at a time limit) or SIGINT during the benchmarks; a
-    ``BaseException``, so that the parts' ``except Exception`` (a kernel that does not compile)
-    let it through."""
+    ``BaseException``, so that an ``except Exception`` on the way (the library's checks of whether
+    a kernel compiles) lets it through. Python runs the handler between bytecodes, so a signal
+    during a long XLA call takes effect when the call returns (``timeout -k`` kills after that)."""
 
 
 @functools.lru_cache(maxsize=None)
@@ -1103,9 +1106,11 @@ def main(argv=None) -> int:
     def write(partial: bool):
         out.parent.mkdir(parents=True, exist_ok=True)
         rows = [r for part in _MEASURED for r in part]
-        out.write_text(json.dumps({"device": device, "jax": jax.__version__, "ceilings": ceilings,
+        tmp = out.with_name(out.name + ".tmp")  # a file that is there is whole
+        tmp.write_text(json.dumps({"device": device, "jax": jax.__version__, "ceilings": ceilings,
                                    "rows": rows, "argv": sys.argv[1:], "partial": partial},
                                   indent=1) + "\n")
+        os.replace(tmp, out)
         return rows
 
     def on_signal(signum, frame):
@@ -1113,8 +1118,10 @@ def main(argv=None) -> int:
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
-        ceilings.update(run_parts(args, parts))
+        run_parts(args, parts, ceilings)
     except Stopped as e:
+        for s in previous:  # a second signal must not interrupt the writing
+            signal.signal(s, signal.SIG_IGN)
         rows = write(partial=True)
         print(f"\nstopped by {e} in the middle of the run: wrote the {len(rows)} rows measured "
               f"by then to {out} (\"partial\": true)", file=sys.stderr)
@@ -1128,11 +1135,11 @@ def main(argv=None) -> int:
     return 0
 
 
-def run_parts(args, parts) -> dict:
-    """Runs the chosen parts in order (their rows land in ``_MEASURED``); returns the ceilings."""
-    ceilings = {}
+def run_parts(args, parts, ceilings: dict) -> None:
+    """Runs the chosen parts in order; their rows land in ``_MEASURED``, the device's ceilings in
+    ``ceilings`` (filled in place, so that a run stopped later still writes them)."""
     if parts & {"ceilings", "prefs"}:
-        ceilings = measure_ceilings(args.quick)
+        ceilings.update(measure_ceilings(args.quick))
         print(f"  ceilings {ceilings}", file=sys.stderr, flush=True)
     if "prefs" in parts:
         sizes = QUICK_SIZES if args.quick else SIZES
@@ -1166,7 +1173,6 @@ def run_parts(args, parts) -> dict:
                     2 if args.quick else args.seeds_iterations, sets)
     if "e2e" in parts:
         bench_e2e(args.e2e_configs.split(","), seeds_list, sets, ROOT / "runs" / "bench")
-    return ceilings
 
 
 if __name__ == "__main__":

@@ -258,23 +258,31 @@ def test_bench_stopped_by_sigterm_writes_the_rows_measured(tmp_path):
     import json
     import signal
     import subprocess
-    import time
+
+    import threading
 
     out = tmp_path / "bench.json"
     proc = subprocess.Popen(
         [sys.executable, str(ROOT / "scripts" / "bench.py"), "--quick", "--parts", "linalg",
          "--json", str(out)], stderr=subprocess.PIPE, text=True, cwd=ROOT)
-    printed = 0
-    deadline = time.monotonic() + 300
-    for line in proc.stderr:  # stop it once two rows are printed, well before the part ends
-        printed += line.lstrip().startswith("linalg ")
-        if printed == 2 or time.monotonic() > deadline:
-            proc.send_signal(signal.SIGTERM)
-            break
-    rest = proc.stderr.read()
-    assert proc.wait(timeout=120) == 128 + signal.SIGTERM, rest
+    watchdog = threading.Timer(300, proc.kill)  # a silent child must not hang the suite
+    watchdog.start()
+    try:
+        printed = 0
+        for line in proc.stderr:  # stop it once two rows are printed, well before the part ends
+            printed += line.lstrip().startswith("linalg ")
+            if printed == 2:
+                proc.send_signal(signal.SIGTERM)
+                break
+        rest = proc.stderr.read()
+        rc = proc.wait(timeout=120)
+    finally:
+        watchdog.cancel()
+    assert rc == 128 + signal.SIGTERM, rest
     printed += sum(line.lstrip().startswith("linalg ") for line in rest.splitlines())
     data = json.loads(out.read_text())
     assert data["partial"] is True and "stopped by SIGTERM" in rest
-    assert 2 <= len(data["rows"]) == printed  # each printed row is in the file, no more
+    # each printed row is in the file (a row is kept, then printed: a signal between the two
+    # leaves one row more than printed)
+    assert printed >= 2 and printed <= len(data["rows"]) <= printed + 1
     assert all(r["bench"] == "linalg" and r["seconds"] > 0 for r in data["rows"])

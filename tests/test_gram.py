@@ -87,8 +87,9 @@ def _learner_after_iterations(gram_block, iterations=4):
 def test_learner_keeps_the_recomputed_gram(x64, gram_block):
     """After a few iterations the learner's kept P P^T is the recomputation, whatever the number
     of new points per step of its update (``run.gram_block``: 8 makes several steps per
-    iteration, 512 one step wider than the dictionary's capacity of 160)."""
+    iteration; 512 acts as the dictionary's capacity of 160, one step)."""
     learner, state, added = _learner_after_iterations(gram_block)
+    assert learner.gram_block == min(gram_block, 160)
     full = learner.full_gram(state)
     assert int(state.dictionary.count) > 20
     assert max(added) > 8  # 8: several update steps in some iteration
