@@ -356,6 +356,21 @@ def update_learner(x, dtype, precision="highest", solve="xla", gram_block=None):
     return dict(learner=learner, state=state, new=cast(x["new"]))
 
 
+def with_chunk_size(x, chunk: int):
+    """``build_update_inputs``'s data for a learner that streams the store ``chunk`` samples at a
+    time: the same samples, the store padded with empty rows to whole chunks."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    store = x["store"]
+    pad = -(-store.capacity // chunk) * chunk - store.capacity
+    padded = store._replace(**{f: jnp.pad(getattr(store, f), [(0, pad)] + [(0, 0)] * (
+        getattr(store, f).ndim - 1)) for f in ("obs", "action", "reward", "next_obs")})
+    return dict(x, store=padded, chunk=chunk,
+                config=dataclasses.replace(x["config"], chunk_size=chunk))
+
+
 def bench_update(quick: bool) -> list[dict]:
     """One learning update as the learner does it (``Learner.regression`` after growth), in its
     parts. Float64 keeps ``P P^T`` and updates it; float32 recomputes the normal equations. Both
@@ -386,15 +401,21 @@ def bench_update(quick: bool) -> list[dict]:
 
     # float64 also with the kept P P^T updated 512 new points per step (run.gram_block): one step
     # for the hand's 346 new points instead of three, 3 triangular solves against the factor
-    # instead of 7 (docs/performance.md, "The kept P P^T's block")
-    variants = [(dt, "highest", sv, None) for dt in (jnp.float64, jnp.float32)
-                for sv in ("xla", "blocked")] + [(jnp.float64, "highest", "xla", 512)] + [
-        (jnp.float32, p, "blocked", None) for p in bench_precisions() if p in FLOAT32_ALGORITHMS]
-    for dtype, prec, tri, gram_block in variants:
+    # instead of 7; float32 also with every stored sample in one chunk (kdpp.chunk_size = 8192):
+    # one C x C triangular solve per sweep instead of three (docs/performance.md, "The kept
+    # P P^T's block")
+    wide = 4 * int(inputs64["chunk"])
+    variants = [(dt, "highest", sv, None, None) for dt in (jnp.float64, jnp.float32)
+                for sv in ("xla", "blocked")] + [(jnp.float64, "highest", "xla", 512, None),
+                                                 (jnp.float32, "highest", "xla", None, wide)] + [
+        (jnp.float32, p, "blocked", None, None) for p in bench_precisions()
+        if p in FLOAT32_ALGORITHMS]
+    for dtype, prec, tri, gram_block, chunk in variants:
         name = jnp.dtype(dtype).name + ("" if prec == "highest" else f" {prec}") + (
             " blocked" if tri == "blocked" and prec == "highest" else "") + (
-            f" gram {gram_block}" if gram_block else "")
-        x = dict(inputs64, **update_learner(inputs64, dtype, prec, tri, gram_block))
+            f" gram {gram_block}" if gram_block else "") + (f" chunk {chunk}" if chunk else "")
+        base = inputs64 if chunk is None else with_chunk_size(inputs64, chunk)
+        x = dict(base, **update_learner(base, dtype, prec, tri, gram_block))
         learner, new = x["learner"], x["new"]
         state = x["state"]._replace(alpha=alpha64.astype(dtype))
         h, params = state.hyper, x["params"]
@@ -459,7 +480,8 @@ def bench_update(quick: bool) -> list[dict]:
         for part, (f, args) in parts.items():
             t, first = timeit(f, *args, repeats=10, budget_s=20.0)
             rows.append(dict(bench="update", dtype=jnp.dtype(dtype).name, precision=prec,
-                             solve=tri, gram_block=learner.gram_block, part=part, seconds=t,
+                             solve=tri, gram_block=learner.gram_block,
+                             chunk_size=learner.config.chunk_size, part=part, seconds=t,
                              first_call_s=first, **x["sizes"]))
             print(f"  update {name:16s} {part:40s} {t * 1e3:9.2f} ms", file=sys.stderr,
                   flush=True)
@@ -999,13 +1021,16 @@ def print_tables(device, ceilings, rows):
         s = upd[0]
         print(f"\nlearning update, N = {s['n']} stored samples, M = {s['m']} dictionary points "
               f"(capacity {s['capacity']}), {s['b']} candidates, |A| = {s['actions']}")
-        def column(r):
-            return r["dtype"], r["precision"], r["solve"], r.get("gram_block", 128)
+        def column(r):  # the defaults where a row predates the key
+            return (r["dtype"], r["precision"], r["solve"], r.get("gram_block", 128),
+                    r.get("chunk_size", s.get("chunk_size", 2048)))
 
         cols = list(dict.fromkeys(column(r) for r in upd))
+        chunk0 = column(s)[4]
         print("\n| part | " + " | ".join(
             d + ("" if p == "highest" else f" {p}") + (" blocked" if v == "blocked" else "")
-            + ("" if g == 128 else f" gram {g}") + " (ms)" for d, p, v, g in cols) + " |")
+            + ("" if g == 128 else f" gram {g}") + ("" if c == chunk0 else f" chunk {c}")
+            + " (ms)" for d, p, v, g, c in cols) + " |")
         print("|---" * (len(cols) + 1) + "|")
         for part in dict.fromkeys(r["part"] for r in upd):
             t = {column(r): r["seconds"] for r in upd if r["part"] == part}

@@ -286,3 +286,25 @@ def test_bench_stopped_by_sigterm_writes_the_rows_measured(tmp_path):
     # leaves one row more than printed)
     assert printed >= 2 and printed <= len(data["rows"]) <= printed + 1
     assert all(r["bench"] == "linalg" and r["seconds"] > 0 for r in data["rows"])
+
+
+def test_update_inputs_with_a_wider_chunk_hold_the_same_samples(x64):
+    """The update benchmark's wide-chunk column streams the same store in fewer, wider chunks:
+    the padded store has whole chunks and gives the same P P^T."""
+    import jax
+    import jax.numpy as jnp
+
+    import bench
+    from kdpp_jax.gram import stored_gram
+
+    x = bench.build_update_inputs(jnp.float64, quick=True)
+    wide = bench.with_chunk_size(x, 4 * x["chunk"])
+    s0, s1 = x["store"], wide["store"]
+    assert s1.capacity % wide["chunk"] == 0 and s1.capacity > s0.capacity
+    assert int(s1.count) == int(s0.count) and wide["config"].chunk_size == wide["chunk"]
+    np.testing.assert_array_equal(s1.obs[:s0.capacity], s0.obs)
+    np.testing.assert_array_equal(s1.next_obs[s0.capacity:], 0.0)
+    gram = jax.jit(stored_gram, static_argnums=4)
+    g0 = gram(x["d"], s0, x["codes"], x["params"], x["chunk"])
+    g1 = gram(x["d"], s1, x["codes"], x["params"], wide["chunk"])
+    np.testing.assert_allclose(g1, g0, rtol=0, atol=1e-12 * float(jnp.abs(g0).max()))
