@@ -23,7 +23,9 @@ Writes to DIR (default ``runs/<config name>``):
 ``--resume DIR`` continues from the newest good checkpoint in DIR (the config is DIR/config.json
 unless CONFIG is given; a CONFIG that differs from the checkpoint's is refused unless ``--force``),
 and gives the same metrics.jsonl and summary.json as an uninterrupted run (except wall times and
-``peak_memory_bytes``, measurements of the processes).
+the memory keys, measurements of the processes: ``memory_by_piece`` lists each process's peak and,
+for a resumed one, the device bytes in use right after the checkpoint was read (GPU only);
+``peak_memory_bytes`` is the largest peak).
 Ctrl-C (SIGINT) or SIGTERM (a scheduler's time limit, ``timeout``) stops after the iteration in
 progress, with its checkpoint saved; a second signal stops at once.
 
@@ -508,12 +510,17 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
     reached = [0] * k  # iterations whose test rollout met the criterion at some step
     warned = []
     faults = []
+    pieces = []  # the memory of the processes before this one (a resumed run's pieces)
     ck = load_latest_checkpoint(out_dir, state, config_dict, force) if resume else None
     if ck is None and sequential and resume:
         state = fresh_state()
+    # device bytes in use once the checkpoint's state is on the device (GPU; None elsewhere)
+    after_restore = device_bytes_in_use() if ck is not None else None
     if ck is not None:
         state, start, success_at = ck.state, ck.iteration, ck.success_at
         e = ck.extra
+        # a checkpoint written before the pieces were recorded had at least one piece before
+        pieces = list(e.get("memory_by_piece", [{"peak_bytes": None, "kind": None}]))
         final_reward, test_return = list(e["final_reward"]), list(e["test_return"])
         dict_size, successes = list(e["dictionary_size"]), list(e["successes"])
         reached = list(e.get("test_reached_iterations", reached))
@@ -544,6 +551,11 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
         _truncate_metrics(out_dir / "metrics.jsonl", start)
     log = open(out_dir / "metrics.jsonl", "a" if resume else "w")
     t_start = time.perf_counter()
+
+    def this_piece():
+        m = peak_memory()
+        return {"peak_bytes": m["peak_memory_bytes"], "kind": m["peak_memory_kind"],
+                "after_restore_bytes": after_restore}
 
     def on_iteration(t, metrics, active, wall):
         for i in np.flatnonzero(active):
@@ -597,6 +609,7 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
             "test_reached_iterations": [int(x) for x in reached],
             "wall_s": prior_wall + time.perf_counter() - t_start,
             "dictionary_full_warned": bool(warned), "label": label, "numerical_faults": faults,
+            "memory_by_piece": pieces + [this_piece()],
             # the sample store's block layout depends on the device count (see Learner)
             "devices": int(getattr(learner, "devices", 1)),
         }
@@ -654,7 +667,7 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
         "samples_dropped": [int(x) for x in final.dropped_samples],
         "numerical_faults": faults,
         "device": device_description(),
-        **peak_memory(),
+        **run_peak_memory(pieces + [this_piece()]),
     }
     _write_atomic(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary
@@ -735,6 +748,8 @@ def _train_seed_by_seed(cfg, out_dir, label, quiet, resume, force, stop, last_sa
     summary["numerical_faults"] = [dict(f, seed=b) for b, sub in enumerate(subs)
                                    for f in sub["numerical_faults"]]
     summary["peak_memory_bytes"] = max(sub["peak_memory_bytes"] for sub in subs)
+    summary["memory_by_piece"] = [dict(p, seed=b) for b, sub in enumerate(subs)
+                                  for p in sub.get("memory_by_piece", [])]
     summary["seeds_run"] = "one after another, each a sub-run in seed-XX/"
     _write_atomic(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary
@@ -773,18 +788,38 @@ def _report_intractable_from(cfg: Config, out_dir: Path, label: str, sub: dict) 
     return summary
 
 
-def peak_memory() -> dict:
-    """``peak_memory_bytes`` of the run: the device's peak bytes in use where the backend reports
-    it (GPU; ``peak_memory_kind = "device"``), else the process's maximum resident set size
-    (``"host_rss"``)."""
-    import resource
-
+def _memory_stats() -> dict:
     import jax
 
     try:
-        stats = jax.devices()[0].memory_stats() or {}
+        return jax.devices()[0].memory_stats() or {}
     except Exception:  # backends without memory statistics
-        stats = {}
+        return {}
+
+
+def device_bytes_in_use() -> int | None:
+    """The device's bytes in use now where the backend reports them (GPU), else None."""
+    stats = _memory_stats()
+    return int(stats["bytes_in_use"]) if "bytes_in_use" in stats else None
+
+
+def run_peak_memory(pieces) -> dict:
+    """The summary's memory keys for a run made of ``pieces`` (one per process, the last this
+    one's: ``{"peak_bytes", "kind", "after_restore_bytes"}``): ``peak_memory_bytes`` the largest
+    peak among the pieces measured the way this one is (a piece from a checkpoint written before
+    pieces were recorded counts as unknown), ``peak_memory_kind``, and ``memory_by_piece``."""
+    kind = pieces[-1]["kind"]
+    peak = max(p["peak_bytes"] for p in pieces if p.get("kind") == kind)
+    return {"peak_memory_bytes": peak, "peak_memory_kind": kind, "memory_by_piece": pieces}
+
+
+def peak_memory() -> dict:
+    """``peak_memory_bytes`` of this process so far: the device's peak bytes in use where the
+    backend reports it (GPU; ``peak_memory_kind = "device"``), else the process's maximum resident
+    set size (``"host_rss"``)."""
+    import resource
+
+    stats = _memory_stats()
     if "peak_bytes_in_use" in stats:
         return {"peak_memory_bytes": int(stats["peak_bytes_in_use"]), "peak_memory_kind": "device"}
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux, bytes on macOS

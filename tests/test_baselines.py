@@ -1037,7 +1037,8 @@ def test_kdpp_train_runs_kept_factor_seeds_one_after_another(tmp_path, capsys, r
     # every key of the batched run's summary (a per-seed key missing from PER_SEED_KEYS would
     # take seed 0's value here), the floats to rounding; the times are the runs' own
     assert set(sum1) == set(sum0) | {"seeds_run"}
-    for key in set(sum0) - {"wall_s", "wall_s_per_iteration", "peak_memory_bytes"}:
+    for key in set(sum0) - {"wall_s", "wall_s_per_iteration", "peak_memory_bytes",
+                            "memory_by_piece"}:
         if key in ("final_reward", "test_return"):
             np.testing.assert_allclose(sum1[key], sum0[key], rtol=1e-7, err_msg=key)
         else:

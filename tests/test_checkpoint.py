@@ -229,8 +229,13 @@ def rows(out_dir):
 def summary(out_dir):
     s = json.loads((out_dir / "summary.json").read_text())
     s.pop("wall_s"), s.pop("wall_s_per_iteration")
-    s.pop("peak_memory_bytes")  # a measurement of the process, not of the run
+    s.pop("peak_memory_bytes")  # measurements of the processes, not of the run
+    s.pop("memory_by_piece")
     return s
+
+
+def pieces(out_dir):
+    return json.loads((out_dir / "summary.json").read_text())["memory_by_piece"]
 
 
 @pytest.fixture(scope="module")
@@ -275,6 +280,12 @@ def test_killed_run_resumes_identically(tmp_path, reference):
     ref = reference()
     assert rows(out) == ref["rows"]
     assert summary(out) == ref["summary"]
+    # the killed process's memory came with its checkpoint; the run's peak is the larger one
+    first, second = pieces(out)
+    assert first["after_restore_bytes"] is None and first["peak_bytes"] > 0
+    assert second["kind"] == first["kind"] == "host_rss"  # the CPU: no device statistics
+    s = json.loads((out / "summary.json").read_text())
+    assert s["peak_memory_bytes"] == max(first["peak_bytes"], second["peak_bytes"])
 
 
 def test_sigint_saves_and_resumes(tmp_path, reference):
@@ -387,3 +398,6 @@ def test_seed_sub_runs_stopped_in_the_second_seed_resume_to_the_whole_run(tmp_pa
     assert rows(out) == rows(ref)
     assert summary(out) == summary(ref)
     assert not list_checkpoints(out / "seed-01")  # a completed sub-run keeps none
+    # seed 0 ran in the stopped process, seed 1 in both
+    assert [p["seed"] for p in pieces(out)] == [0, 1, 1]
+    assert [p["seed"] for p in pieces(ref)] == [0, 1]
