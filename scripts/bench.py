@@ -404,10 +404,15 @@ def bench_update(quick: bool) -> list[dict]:
     # instead of 7; float32 also with every stored sample in one chunk (kdpp.chunk_size = 8192):
     # one C x C triangular solve per sweep instead of three (docs/performance.md, "The kept
     # P P^T's block")
+    # in the order of interest, so that a run cut by its time limit has the defaults and the
+    # two solve-count variants first (bench.py writes the rows measured when stopped)
     wide = 4 * int(inputs64["chunk"])
-    variants = [(dt, "highest", sv, None, None) for dt in (jnp.float64, jnp.float32)
-                for sv in ("xla", "blocked")] + [(jnp.float64, "highest", "xla", 512, None),
-                                                 (jnp.float32, "highest", "xla", None, wide)] + [
+    variants = [(jnp.float64, "highest", "xla", None, None),
+                (jnp.float64, "highest", "xla", 512, None),
+                (jnp.float32, "highest", "xla", None, None),
+                (jnp.float32, "highest", "xla", None, wide),
+                (jnp.float64, "highest", "blocked", None, None),
+                (jnp.float32, "highest", "blocked", None, None)] + [
         (jnp.float32, p, "blocked", None, None) for p in bench_precisions()
         if p in FLOAT32_ALGORITHMS]
     for dtype, prec, tri, gram_block, chunk in variants:
