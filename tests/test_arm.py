@@ -90,7 +90,7 @@ def test_success_near_target():
     env = PlanarArm(3)
     # three links of 1/3 at cumulative angles (t, 0, -t): tip at ((1 + 2 cos t) / 3, 0)
     t = math.acos((3 * 0.683 - 1) / 2)
-    s = env.reset(jax.random.PRNGKey(0))._replace(pipeline_state=jnp.array([t, -t, -t]))
+    s = env.reset(jax.random.PRNGKey(0))._replace(obs=jnp.array([t, -t, -t]))
     s = env.step(s, jnp.int32(13))  # action 13 of 27 holds every joint
     assert float(s.reward) > -1e-6 and bool(env.success(s))
 
