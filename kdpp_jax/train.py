@@ -511,12 +511,13 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
     warned = []
     faults = []
     pieces = []  # the memory of the processes before this one (a resumed run's pieces)
+    after_restore = None
     ck = load_latest_checkpoint(out_dir, state, config_dict, force) if resume else None
     if ck is None and sequential and resume:
         state = fresh_state()
-    # device bytes in use once the checkpoint's state is on the device (GPU; None elsewhere)
-    after_restore = device_bytes_in_use() if ck is not None else None
     if ck is not None:
+        # device bytes in use once the checkpoint's state is on the device (GPU; None elsewhere)
+        after_restore = device_bytes_in_use()
         state, start, success_at = ck.state, ck.iteration, ck.success_at
         e = ck.extra
         # a checkpoint written before the pieces were recorded had at least one piece before

@@ -399,13 +399,11 @@ def bench_update(quick: bool) -> list[dict]:
     alpha64, _ = solve_dual_weights(x["state"].dictionary.chol, eqs, sigma)
     from kdpp_jax.kernels import FLOAT32_ALGORITHMS
 
-    # float64 also with the kept P P^T updated 512 new points per step (run.gram_block): one step
-    # for the hand's 346 new points instead of three, 3 triangular solves against the factor
-    # instead of 7; float32 also with every stored sample in one chunk (kdpp.chunk_size = 8192):
-    # one C x C triangular solve per sweep instead of three (docs/performance.md, "The kept
-    # P P^T's block")
-    # in the order of interest, so that a run cut by its time limit has the defaults and the
-    # two solve-count variants first (bench.py writes the rows measured when stopped)
+    # in the order of interest, so that a run cut by its time limit has these first: the
+    # defaults, float64 with the kept P P^T updated 512 new points per step (run.gram_block: one
+    # step for the hand's 346 new points, 3 triangular solves against the factor instead of 7)
+    # and float32 with every stored sample in one chunk (one C x C triangular solve per sweep
+    # instead of three; docs/performance.md, "The kept P P^T's block")
     wide = 4 * int(inputs64["chunk"])
     variants = [(jnp.float64, "highest", "xla", None, None),
                 (jnp.float64, "highest", "xla", 512, None),
@@ -1026,15 +1024,16 @@ def print_tables(device, ceilings, rows):
         s = upd[0]
         print(f"\nlearning update, N = {s['n']} stored samples, M = {s['m']} dictionary points "
               f"(capacity {s['capacity']}), {s['b']} candidates, |A| = {s['actions']}")
-        def column(r):  # the defaults where a row predates the key
-            return (r["dtype"], r["precision"], r["solve"], r.get("gram_block", 128),
-                    r.get("chunk_size", s.get("chunk_size", 2048)))
+        from kdpp_jax.gram import GRAM_BLOCK
+
+        def column(r):
+            return r["dtype"], r["precision"], r["solve"], r["gram_block"], r["chunk_size"]
 
         cols = list(dict.fromkeys(column(r) for r in upd))
-        chunk0 = column(s)[4]
         print("\n| part | " + " | ".join(
             d + ("" if p == "highest" else f" {p}") + (" blocked" if v == "blocked" else "")
-            + ("" if g == 128 else f" gram {g}") + ("" if c == chunk0 else f" chunk {c}")
+            + ("" if g == GRAM_BLOCK else f" gram {g}")
+            + ("" if c == s["chunk_size"] else f" chunk {c}")
             + " (ms)" for d, p, v, g, c in cols) + " |")
         print("|---" * (len(cols) + 1) + "|")
         for part in dict.fromkeys(r["part"] for r in upd):

@@ -258,7 +258,6 @@ def test_bench_stopped_by_sigterm_writes_the_rows_measured(tmp_path):
     import json
     import signal
     import subprocess
-
     import threading
 
     out = tmp_path / "bench.json"
