@@ -126,7 +126,13 @@ def block_ald(s, offered, scalars):
     sidx = jax.lax.broadcasted_iota(jnp.int32, scalars.shape, 0)
     tol, jitter, room, empty0 = (jnp.sum(jnp.where(sidx == k, scalars, 0.0)) for k in range(4))
 
-    # (selects only, no bool-to-float conversions: the Triton lowering mistypes those)
+    # Selects only, no bool-to-float conversions: the Triton lowering mistypes those. Nor a
+    # select between two Python scalars (``where(c, 1.0, 2.0)``): Pallas' Triton lowering of
+    # select_n types weak-typed literal operands like the predicate, as booleans (jax 0.10), so
+    # the flag 2.0 came out as 0.0 in float32 and float64 failed to compile; the flags are
+    # selected between traced vectors instead.
+    one = jnp.ones((b,), s.dtype)
+
     def step(i, carry):
         sw, lb, flags, added, empty = carry
         col = jnp.sum(jnp.where(cols == i, sw, 0.0), axis=1)  # sw[:, i]
@@ -138,7 +144,7 @@ def block_ald(s, offered, scalars):
         new_col = off + jnp.where(idx == i, jnp.where(take, pivot, 1.0), 0.0)
         lb = jnp.where(cols == i, new_col[:, None], lb)
         sw = sw - off[:, None] * off[None, :]
-        flag = jnp.where(take, 1.0, jnp.where(novel, 2.0, 0.0))
+        flag = jnp.where(take, one, jnp.where(novel, 2.0 * one, 0.0 * one))
         flags = jnp.where(idx == i, flag, flags)
         return sw, lb, flags, jnp.where(take, added + 1.0, added), jnp.where(take, 0.0, empty)
 
@@ -165,13 +171,14 @@ def block_ald_pallas(s, offered, scalars, interpret: bool = False):
 
 def pallas_probe_block(dtype, b: int = GROWTH_BLOCK):
     """A fixed block for :func:`pallas_agrees`: the Gram of 32 Gaussian points in 3-D, 80%
-    offered, TOL = 1e-2, so that some candidates are added and some rejected."""
+    offered, TOL = 1e-2, room for 16, so that some candidates are added, some rejected and some
+    refused because the buffer is full (each of the three flags)."""
     rng = np.random.default_rng(0)
     x = rng.standard_normal((b, 3))
     s = jnp.asarray(np.exp(-0.5 * np.sum((x[:, None] - x[None]) ** 2, -1)), dtype)
     offered = jnp.asarray(rng.random(b) < 0.8, dtype)
     scalars = jnp.zeros((max(b, 4),), dtype).at[:4].set(
-        jnp.asarray([1e-2, 1e-6, b - 4, 1.0], dtype))
+        jnp.asarray([1e-2, 1e-6, b // 2, 1.0], dtype))
     return s, offered, scalars
 
 

@@ -207,12 +207,13 @@ def test_pallas_probe_answers_inside_a_trace(x64):
 
 def test_pallas_probe_checks_agreement(x64, monkeypatch):
     """The probe that makes the Pallas kernel the GPU default: its block adds some candidates and
-    rejects others, the interpreted kernel passes it, and a kernel that disagrees is refused."""
+    rejects and refuses others (all three flags), the interpreted kernel passes it, and a kernel
+    that disagrees is refused."""
     import kdpp_jax.dictionary as dictionary
 
     dictionary.pallas_agrees.cache_clear()
     _, flags = dictionary.block_ald(*dictionary.pallas_probe_block(jnp.float64))
-    assert {0.0, 1.0} <= set(np.asarray(flags).tolist())
+    assert set(np.asarray(flags).tolist()) == {0.0, 1.0, 2.0}
     assert dictionary.pallas_agrees("float64", interpret=True)
     real = dictionary.block_ald_pallas
 
