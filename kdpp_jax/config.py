@@ -59,6 +59,13 @@ class RunConfig:
     #: any value gives the same G up to rounding (tested); above the dictionary's capacity it
     #: acts as the capacity. KDPP in float64 only (float32 recomputes the normal equations)
     gram_block: int = GRAM_BLOCK
+    #: form ``L^-1`` of the grown dictionary factor once per iteration (one solve against the
+    #: identity) and make every solve of the kept ``P P^T``'s update, of ``P y`` and of alpha a
+    #: product with it (:func:`kdpp_jax.linalg.lower_inverse`): on a GPU a matmul runs at its
+    #: full rate where a narrow triangular solve did not (docs/performance.md, "The kept P P^T's
+    #: block"). The same result up to rounding (tested); off until a GPU measures it. KDPP in
+    #: float64 only
+    gram_inverse: bool = False
     #: run the whole learner in float64 (default; see README "Numerics": in float32 the whitened
     #: solve and the ALD test lose the accuracy the DPP recursion needs on CPU)
     x64: bool = True
@@ -235,6 +242,11 @@ def _check_range(cfg: Config) -> None:
         if getattr(r, key) != default and a.name != "kdpp":
             raise ConfigError(f"run.{key} = {getattr(r, key)!r} applies to KDPP only "
                               f"(algo.name = {a.name!r})")
+    if r.gram_inverse and a.name != "kdpp":
+        raise ConfigError(f"run.gram_inverse applies to KDPP only (algo.name = {a.name!r})")
+    if r.gram_inverse and not r.x64:
+        raise ConfigError("run.gram_inverse applies to float64 runs only (run.x64 = true): "
+                          "float32 recomputes the normal equations instead of keeping P P^T")
     if r.gram_block != GRAM_BLOCK and not r.x64:
         raise ConfigError(f"run.gram_block = {r.gram_block} applies to float64 runs only "
                           "(run.x64 = true): float32 recomputes the normal equations instead of "

@@ -31,7 +31,7 @@ from jax.scipy.linalg import solve_triangular
 
 from kdpp_jax.dictionary import Dictionary
 from kdpp_jax.kernels import HIGHEST, KernelParams, action_gram, state_gram
-from kdpp_jax.linalg import lower_solve
+from kdpp_jax.linalg import factor_solve
 from kdpp_jax.regression import whitened_gram
 from kdpp_jax.samples import SampleStore, filled_chunks, store_chunk
 
@@ -100,14 +100,16 @@ def new_point_rows(d: Dictionary, start, block: int):
 
 def gram_extension_terms(d: Dictionary, start, store: SampleStore, action_codes,
                          params: KernelParams, chunk_size: int, block: int, precision=HIGHEST,
-                         solve: str = "xla"):
+                         solve: str = "xla", inv=None):
     """The sums over stored samples that a block of new points needs: ``K_MN Z^T`` (C, block)
     over the points before ``start`` and ``Z Z^T`` (block, block), where ``Z = D^-1 X`` are the
     new points' rows of P (module docstring). Sums over samples, so a sharded store adds them
-    over devices."""
+    over devices. ``inv``: ``L^-1`` of ``d``'s factor, if formed (``run.gram_inverse``): its
+    leading ``start`` square is the inverse of the old points' factor, so products with it give
+    the same solves (``B`` is zero from ``start`` on, and ``L^-T`` keeps that)."""
     idx, valid, b, dd = new_point_rows(d, start, block)
     # (block, C) = (L^-T B^T)^T, 0 from start
-    vt = lower_solve(d.chol, b.T, precision, solve, transpose=True).T
+    vt = factor_solve(d.chol, b.T, precision, solve, transpose=True, inv=inv).T
     ka = masked_action_gram(d, action_codes, params, precision).T  # (C, A)
     old = jnp.arange(d.capacity) < start
 
@@ -134,12 +136,13 @@ def gram_extension_terms(d: Dictionary, start, store: SampleStore, action_codes,
 
 
 def gram_with_new_points(gram, d: Dictionary, start, kz, zz, block: int, precision=HIGHEST,
-                         solve: str = "xla"):
+                         solve: str = "xla", inv=None):
     """G with the rows and columns of the points ``start .. start + block`` filled in, from the
     sums of :func:`gram_extension_terms` (rows of points past ``d.count`` stay zero)."""
     idx = start + jnp.arange(block, dtype=jnp.int32)
     old = jnp.arange(d.capacity) < start
-    cross = jnp.where(old[:, None], lower_solve(d.chol, kz, precision, solve), 0.0)  # P_old Z^T
+    # P_old Z^T: kz is zero from start on, and the rows from start on are masked
+    cross = jnp.where(old[:, None], factor_solve(d.chol, kz, precision, solve, inv=inv), 0.0)
     rows = cross.T.at[:, idx].set(0.5 * (zz + zz.T), mode="drop")  # (block, C)
     gram = gram.at[idx].set(rows, mode="drop")
     return gram.at[:, idx].set(rows.T, mode="drop")
@@ -147,15 +150,17 @@ def gram_with_new_points(gram, d: Dictionary, start, kz, zz, block: int, precisi
 
 def extend_gram(gram, d: Dictionary, start, store: SampleStore, action_codes,
                 params: KernelParams, chunk_size: int, precision=HIGHEST, block: int = GRAM_BLOCK,
-                sum_fn=lambda x: x, solve: str = "xla"):
+                sum_fn=lambda x: x, solve: str = "xla", inv=None):
     """G over ``store`` for the dictionary ``d``, from G for its first ``start`` points: the new
-    points are taken ``block`` at a time. ``sum_fn`` adds the per-sample sums over devices."""
+    points are taken ``block`` at a time. ``sum_fn`` adds the per-sample sums over devices.
+    ``inv``: ``L^-1`` of ``d``'s factor, if formed: every solve against the factor is then a
+    product with it."""
 
     def body(carry):
         at, g = carry
         y, xx = sum_fn(gram_extension_terms(d, at, store, action_codes, params, chunk_size, block,
-                                            precision, solve))
-        return at + block, gram_with_new_points(g, d, at, y, xx, block, precision, solve)
+                                            precision, solve, inv))
+        return at + block, gram_with_new_points(g, d, at, y, xx, block, precision, solve, inv)
 
     start = jnp.asarray(start, jnp.int32)
     _, gram = jax.lax.while_loop(lambda c: c[0] < d.count, body, (start, gram))

@@ -39,7 +39,8 @@ from kdpp_jax.gram import (
     stored_gram,
 )
 from kdpp_jax.kernels import HIGHEST, KernelParams, state_gram
-from kdpp_jax.linalg import check_cholesky_form, lower_solve, uses_blocked
+from kdpp_jax.linalg import (check_cholesky_form, factor_solve, inverse_solve, lower_inverse,
+                             uses_blocked)
 from kdpp_jax.platform import batched_lapack_can_deadlock
 from kdpp_jax.preferences import action_weights, preferences_from_weights
 from kdpp_jax.regression import (
@@ -265,7 +266,7 @@ class Learner:
 
     def __init__(self, env: Any, config: LearnerConfig, precision=HIGHEST, dtype=jnp.float32,
                  mesh=None, solve: str = "xla", factor: str = "xla", num_block_sizes: int = 8,
-                 gram_block: int = GRAM_BLOCK):
+                 gram_block: int = GRAM_BLOCK, gram_inverse: bool = False):
         self.env = env
         self.config = config
         self.precision = precision
@@ -277,6 +278,9 @@ class Learner:
         if int(gram_block) < 1:
             raise ValueError(f"gram_block must be >= 1, got {gram_block}")
         self.gram_block = min(int(gram_block), config.dictionary_capacity)
+        #: whether the float64 update forms ``L^-1`` of the grown factor once per iteration and
+        #: makes each of its solves against the factor a product with it (``run.gram_inverse``)
+        self.gram_inverse = bool(gram_inverse)
         #: the form of the M x M system's Cholesky factorisation (:func:`kdpp_jax.linalg.cholesky`)
         self.factor = check_cholesky_form(factor)
         self.dtype = jnp.dtype(dtype)
@@ -292,6 +296,9 @@ class Learner:
         #: ``P P^T`` kept and updated across iterations (float64) or recomputed (float32); see
         #: :meth:`regression`
         self.incremental_gram = self.dtype == jnp.float64
+        if self.gram_inverse and not self.incremental_gram:
+            raise ValueError("gram_inverse applies to float64 learners only (float32 recomputes "
+                             "the normal equations)")
         #: rows per piece of the next states a chunk of the target pass evaluates: the rest are
         #: the next rows' states (:func:`kdpp_jax.samples.next_state_values`), since the store
         #: appends whole J-step trajectories; this holds a chunk's trajectory ends and last row
@@ -389,19 +396,33 @@ class Learner:
         eqs, bad, sq = self._sum((eqs, (~finite).astype(sq.dtype), sq))
         return eqs, bad == 0, sq
 
+    def factor_inverse(self, d: Dictionary):
+        """``L^-1`` of ``d``'s factor with ``gram_inverse`` (one solve against the identity,
+        :func:`kdpp_jax.linalg.lower_inverse`), else None: the solves take the factor."""
+        if not self.gram_inverse:
+            return None
+        return lower_inverse(d.chol, self.precision, self.solve)
+
     def update_gram(self, gram, d0: Dictionary, d1: Dictionary, store: SampleStore,
-                    local: Transitions, stored, params):
+                    local: Transitions, stored, params, inv=None):
         """``P P^T`` after this iteration (float64, :mod:`kdpp_jax.gram`): the new samples
         (``stored``: they went into the store) against the old dictionary, then the new points
         against every stored sample. Each device adds its own samples; the sums go over the
-        mesh."""
+        mesh. ``inv``: :meth:`factor_inverse` of ``d1``, if formed (its leading square over
+        ``d0``'s points is the inverse of ``d0``'s factor)."""
         ka = masked_action_gram(d0, self.action_codes, params, self.precision)
         ok = jnp.broadcast_to(stored, local.action.shape)
         knm = sample_kernel(d0, ka, local.obs, local.action, ok, params, self.precision)
-        gram = gram + self._sum(whitened_gram(d0.chol, knm, self.precision, self.solve))
+        if inv is None:
+            new = whitened_gram(d0.chol, knm, self.precision, self.solve)
+        else:  # d0's rows of P: knm is zero past d0's points, the new points' rows are masked
+            p = inverse_solve(inv, knm.T, self.precision)
+            p = jnp.where((jnp.arange(d0.capacity) < d0.count)[:, None], p, 0.0)
+            new = jnp.matmul(p, p.T, precision=self.precision)
+        gram = gram + self._sum(new)
         return extend_gram(gram, d1, d0.count, self._local_store(store), self.action_codes, params,
                            self.config.chunk_size, self.precision, block=self.gram_block,
-                           sum_fn=self._sum, solve=self.solve)
+                           sum_fn=self._sum, solve=self.solve, inv=inv)
 
     def regression(self, state: LearnerState, d: Dictionary, samples: SampleStore,
                    local: Transitions, stored):
@@ -417,20 +438,24 @@ class Learner:
         c, h = self.config, state.hyper
         params = h.kernel
         slots = c.dictionary_capacity  # the jitter's scale: the whole system's, on any block
+        inv = None
         if self.incremental_gram:
-            gram = self.update_gram(state.gram, state.dictionary, d, samples, local, stored, params)
+            inv = self.factor_inverse(d)
+            gram = self.update_gram(state.gram, state.dictionary, d, samples, local, stored, params,
+                                    inv)
             factor, info = factor_system(gram, h.sigma, self.factor, self.precision, slots)
 
         def sweep(_, carry):
             alpha, _, finite, ok, _, _, _ = carry
             if self.incremental_gram:
                 u, finite_i, sq = self.targets(d, alpha, samples, params, h.gamma, h.eta)
-                eqs = NormalEquations(gram, lower_solve(d.chol, u, self.precision, self.solve))
+                eqs = NormalEquations(gram, factor_solve(d.chol, u, self.precision, self.solve,
+                                                         inv=inv))
                 fac, inf = factor, info
             else:
                 eqs, finite_i, sq = self.normal_equations(d, alpha, samples, params, h.gamma, h.eta)
                 fac, inf = factor_system(eqs.gram, h.sigma, self.factor, self.precision, slots)
-            new_alpha = dual_weights(d.chol, fac, eqs.rhs, self.precision, self.solve)
+            new_alpha = dual_weights(d.chol, fac, eqs.rhs, self.precision, self.solve, inv)
             good = finite_i & inf.ok & jnp.all(jnp.isfinite(new_alpha))
             residual = relative_fit_residual(d.chol, eqs, new_alpha, sq)
             return (jnp.where(good, new_alpha, alpha), eqs.gram, finite & finite_i, ok & good, sq,
@@ -610,6 +635,7 @@ def data_mesh(devices: int | None = None):
 
 def make_learner(env: Any, config: LearnerConfig, precision=HIGHEST, dtype=jnp.float32,
                  mesh=None, solve: str = "xla", factor: str = "xla",
-                 num_block_sizes: int = 8, gram_block: int = GRAM_BLOCK) -> Learner:
+                 num_block_sizes: int = 8, gram_block: int = GRAM_BLOCK,
+                 gram_inverse: bool = False) -> Learner:
     return Learner(env, config, precision, dtype, mesh, solve, factor, num_block_sizes,
-                   gram_block)
+                   gram_block, gram_inverse)

@@ -95,6 +95,31 @@ def lower_solve(chol, rhs, precision=HIGHEST, method: str = "xla",
     return solve(chol, rhs, precision)
 
 
+def lower_inverse(chol, precision=HIGHEST, method: str = "xla") -> jax.Array:
+    """``L^-1`` of a lower factor ``L (C, C)``: one solve against the identity (the form
+    ``method`` names). For many solves against one factor (the float64 update,
+    ``run.gram_inverse``): each is then one matmul (:func:`inverse_solve`), which a GPU runs at
+    its matmul rate where a narrow triangular solve ran at a few TFLOP/s. The inverse of a
+    triangular factor applied as a product has a forward error bound of the same order as a
+    substitution's, ``cond(L)`` times the rounding unit (the learner's L is that of
+    ``K_MM + jitter I``, ``cond(L)^2 = cond(K_MM)``); tested against the solves in float64."""
+    return lower_solve(chol, jnp.eye(chol.shape[0], dtype=chol.dtype), precision, method)
+
+
+def inverse_solve(inv, rhs, precision=HIGHEST, transpose: bool = False) -> jax.Array:
+    """``L^-1 B`` (``L^-T B`` with ``transpose``) as a product with ``inv = L^-1``
+    (:func:`lower_inverse`), ``B (C, n)`` or ``(C,)``."""
+    return jnp.matmul(inv.T if transpose else inv, rhs, precision=precision)
+
+
+def factor_solve(chol, rhs, precision=HIGHEST, method: str = "xla", transpose: bool = False,
+                 inv=None) -> jax.Array:
+    """:func:`lower_solve` against ``chol``, or the product with its inverse ``inv`` if given."""
+    if inv is None:
+        return lower_solve(chol, rhs, precision, method, transpose)
+    return inverse_solve(inv, rhs, precision, transpose)
+
+
 def blocked_cholesky(matrix, precision=HIGHEST, block: int | None = None) -> jax.Array:
     """Lower Cholesky factor of an SPD ``A (C, C)`` by blocked left-looking factorisation.
 

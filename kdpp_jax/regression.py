@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 
 from kdpp_jax.kernels import HIGHEST
-from kdpp_jax.linalg import cholesky, lower_solve
+from kdpp_jax.linalg import cholesky, factor_solve, lower_solve
 
 
 class NormalEquations(NamedTuple):
@@ -132,12 +132,14 @@ def factor_system(gram, sigma, method: str = "xla", precision=HIGHEST,
     return cholesky_with_jitter(system, method=method, precision=precision, scale=scale)
 
 
-def dual_weights(chol, factor, rhs, precision=HIGHEST, solve: str = "xla") -> jax.Array:
+def dual_weights(chol, factor, rhs, precision=HIGHEST, solve: str = "xla",
+                 inv=None) -> jax.Array:
     """``alpha = L^-T (P P^T + sigma^2 I)^-1 P y`` from the factor of :func:`factor_system`;
-    ``solve``: the triangular solves' form (:mod:`kdpp_jax.linalg`)."""
+    ``solve``: the triangular solves' form (:mod:`kdpp_jax.linalg`); ``inv``: ``L^-1``, if
+    formed (:func:`kdpp_jax.linalg.lower_inverse`), for the last step."""
     beta = lower_solve(factor, lower_solve(factor, rhs, precision, solve), precision, solve,
                        transpose=True)
-    return lower_solve(chol, beta, precision, solve, transpose=True)
+    return factor_solve(chol, beta, precision, solve, transpose=True, inv=inv)
 
 
 def solve_dual_weights(chol, eqs: NormalEquations, sigma, precision=HIGHEST, solve: str = "xla",

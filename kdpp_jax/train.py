@@ -360,7 +360,7 @@ def build_learner(cfg: Config):
         return make_learner(build_env(cfg), cfg.kdpp, precision, dtype, mesh=build_mesh(cfg),
                             solve=cfg.run.triangular_solve, factor=cfg.run.cholesky,
                             num_block_sizes=cfg.algo.num_block_sizes,
-                            gram_block=cfg.run.gram_block)
+                            gram_block=cfg.run.gram_block, gram_inverse=cfg.run.gram_inverse)
     from kdpp_jax.baselines import make_baseline
 
     if build_mesh(cfg) is not None:

@@ -329,11 +329,13 @@ def build_update_inputs(dtype, quick: bool):
     return dict(out, **update_learner(out, dtype))
 
 
-def update_learner(x, dtype, precision="highest", solve="xla", gram_block=None):
+def update_learner(x, dtype, precision="highest", solve="xla", gram_block=None,
+                   gram_inverse=False):
     """The learner (matmuls at ``precision``, a name of ``kdpp_jax.kernels.MATMUL_PRECISIONS``;
     triangular solves and the system's factorisation in the form ``solve``, ``kdpp_jax.linalg``;
-    ``gram_block`` new points per step of the kept ``P P^T``'s update, None: the default) and its
-    state for ``build_update_inputs``'s data cast to ``dtype``."""
+    ``gram_block`` new points per step of the kept ``P P^T``'s update, None: the default;
+    ``gram_inverse``: ``run.gram_inverse``) and its state for ``build_update_inputs``'s data cast
+    to ``dtype``."""
     import types
 
     import jax
@@ -350,7 +352,8 @@ def update_learner(x, dtype, precision="highest", solve="xla", gram_block=None):
     from kdpp_jax.gram import GRAM_BLOCK
 
     learner = make_learner(env, x["config"], precision_of(precision), dtype=dtype, solve=solve,
-                           factor=solve, gram_block=gram_block or GRAM_BLOCK)
+                           factor=solve, gram_block=gram_block or GRAM_BLOCK,
+                           gram_inverse=gram_inverse)
     state = learner.init()._replace(dictionary=cast(x["d"]), samples=cast(x["store"]),
                                     gram=cast(x["gram"]))
     return dict(learner=learner, state=state, new=cast(x["new"]))
@@ -383,7 +386,7 @@ def bench_update(quick: bool) -> list[dict]:
     from kdpp_jax.dictionary import grow_dictionary
     from kdpp_jax.gram import stored_gram
     from kdpp_jax.learner import dpp_normal_equations
-    from kdpp_jax.linalg import lower_solve
+    from kdpp_jax.linalg import factor_solve
     from kdpp_jax.regression import dual_weights, factor_system, solve_dual_weights
     from kdpp_jax.samples import append_samples
 
@@ -403,22 +406,25 @@ def bench_update(quick: bool) -> list[dict]:
     # defaults, float64 with the kept P P^T updated 512 new points per step (run.gram_block: one
     # step for the hand's 346 new points, 3 triangular solves against the factor instead of 7)
     # and float32 with every stored sample in one chunk (one C x C triangular solve per sweep
-    # instead of three; docs/performance.md, "The kept P P^T's block")
+    # instead of three; docs/performance.md, "The kept P P^T's block"), float64 with the solves
+    # of the update as products with the factor's inverse (run.gram_inverse)
     wide = 4 * int(inputs64["chunk"])
-    variants = [(jnp.float64, "highest", "xla", None, None),
-                (jnp.float64, "highest", "xla", 512, None),
-                (jnp.float32, "highest", "xla", None, None),
-                (jnp.float32, "highest", "xla", None, wide),
-                (jnp.float64, "highest", "blocked", None, None),
-                (jnp.float32, "highest", "blocked", None, None)] + [
-        (jnp.float32, p, "blocked", None, None) for p in bench_precisions()
+    variants = [(jnp.float64, "highest", "xla", None, None, False),
+                (jnp.float64, "highest", "xla", None, None, True),
+                (jnp.float64, "highest", "xla", 512, None, False),
+                (jnp.float32, "highest", "xla", None, None, False),
+                (jnp.float32, "highest", "xla", None, wide, False),
+                (jnp.float64, "highest", "blocked", None, None, False),
+                (jnp.float32, "highest", "blocked", None, None, False)] + [
+        (jnp.float32, p, "blocked", None, None, False) for p in bench_precisions()
         if p in FLOAT32_ALGORITHMS]
-    for dtype, prec, tri, gram_block, chunk in variants:
+    for dtype, prec, tri, gram_block, chunk, inverse in variants:
         name = jnp.dtype(dtype).name + ("" if prec == "highest" else f" {prec}") + (
             " blocked" if tri == "blocked" and prec == "highest" else "") + (
-            f" gram {gram_block}" if gram_block else "") + (f" chunk {chunk}" if chunk else "")
+            f" gram {gram_block}" if gram_block else "") + (f" chunk {chunk}" if chunk else "") + (
+            " inverse" if inverse else "")
         base = inputs64 if chunk is None else with_chunk_size(inputs64, chunk)
-        x = dict(base, **update_learner(base, dtype, prec, tri, gram_block))
+        x = dict(base, **update_learner(base, dtype, prec, tri, gram_block, inverse))
         learner, new = x["learner"], x["new"]
         state = x["state"]._replace(alpha=alpha64.astype(dtype))
         h, params = state.hyper, x["params"]
@@ -450,25 +456,33 @@ def bench_update(quick: bool) -> list[dict]:
             return learner.normal_equations(d1, alpha, samples, params, h.gamma, h.eta)
 
         if learner.incremental_gram:
-            def gram_update(state, d1, samples, new):
+            # with run.gram_inverse, the inverse of the grown factor (None without) is its own
+            # part, and the parts after it take it as an input
+            inverse_jit = jax.jit(learner.factor_inverse)
+            inv1 = inverse_jit(d1)
+
+            def gram_update(state, d1, samples, new, inv):
                 return learner.update_gram(state.gram, state.dictionary, d1, samples, new, True,
-                                           params)
+                                           params, inv)
 
-            def targets(d1, alpha, samples):
+            def targets(d1, alpha, samples, inv):
                 u, finite, _ = learner.targets(d1, alpha, samples, params, h.gamma, h.eta)
-                return lower_solve(d1.chol, u, learner.precision, learner.solve), finite
+                return factor_solve(d1.chol, u, learner.precision, learner.solve, inv=inv), finite
 
-            gram1 = jax.jit(gram_update)(state, d1, samples, new)
-            rhs1 = jax.jit(targets)(d1, state.alpha, samples)[0]
+            gram1 = jax.jit(gram_update)(state, d1, samples, new, inv1)
+            rhs1 = jax.jit(targets)(d1, state.alpha, samples, inv1)[0]
 
-            def solve(gram, chol, rhs):
+            def solve(gram, chol, rhs, inv):
                 factor, info = factor_system(gram, sigma, learner.factor, learner.precision)
-                return dual_weights(chol, factor, rhs, learner.precision, learner.solve), info.ok
+                return (dual_weights(chol, factor, rhs, learner.precision, learner.solve, inv),
+                        info.ok)
 
+            if learner.gram_inverse:
+                parts["inverse of the grown factor"] = (inverse_jit, (d1,))
             parts["P P^T update (new samples, new points)"] = (
-                jax.jit(gram_update), (state, d1, samples, new))
-            parts["targets + P y"] = (jax.jit(targets), (d1, state.alpha, samples))
-            parts["factor + solve"] = (jax.jit(solve), (gram1, d1.chol, rhs1))
+                jax.jit(gram_update), (state, d1, samples, new, inv1))
+            parts["targets + P y"] = (jax.jit(targets), (d1, state.alpha, samples, inv1))
+            parts["factor + solve"] = (jax.jit(solve), (gram1, d1.chol, rhs1, inv1))
             # what the kept P P^T and its update replace: the normal equations from scratch
             parts["(recomputing the normal equations instead)"] = (
                 jax.jit(equations), (d1, state.alpha, samples))
@@ -484,6 +498,7 @@ def bench_update(quick: bool) -> list[dict]:
             t, first = timeit(f, *args, repeats=10, budget_s=20.0)
             rows.append(dict(bench="update", dtype=jnp.dtype(dtype).name, precision=prec,
                              solve=tri, gram_block=learner.gram_block,
+                             gram_inverse=learner.gram_inverse,
                              chunk_size=learner.config.chunk_size, part=part, seconds=t,
                              first_call_s=first, **x["sizes"]))
             print(f"  update {name:16s} {part:40s} {t * 1e3:9.2f} ms", file=sys.stderr,
@@ -1027,14 +1042,15 @@ def print_tables(device, ceilings, rows):
         from kdpp_jax.gram import GRAM_BLOCK
 
         def column(r):
-            return r["dtype"], r["precision"], r["solve"], r["gram_block"], r["chunk_size"]
+            return (r["dtype"], r["precision"], r["solve"], r["gram_block"], r["chunk_size"],
+                    r["gram_inverse"])
 
         cols = list(dict.fromkeys(column(r) for r in upd))
         print("\n| part | " + " | ".join(
             d + ("" if p == "highest" else f" {p}") + (" blocked" if v == "blocked" else "")
             + ("" if g == GRAM_BLOCK else f" gram {g}")
-            + ("" if c == s["chunk_size"] else f" chunk {c}")
-            + " (ms)" for d, p, v, g, c in cols) + " |")
+            + ("" if c == s["chunk_size"] else f" chunk {c}") + (" inverse" if i else "")
+            + " (ms)" for d, p, v, g, c, i in cols) + " |")
         print("|---" * (len(cols) + 1) + "|")
         for part in dict.fromkeys(r["part"] for r in upd):
             t = {column(r): r["seconds"] for r in upd if r["part"] == part}

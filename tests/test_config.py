@@ -161,12 +161,19 @@ def test_blocked_solves_are_for_kdpp_only(tmp_path):
         load_config(write(tmp_path, TINY), ["run.gram_block=512", "algo.name='dpp'"])
     with pytest.raises(ConfigError, match="run.gram_block = 512 applies to float64 runs only"):
         load_config(write(tmp_path, TINY), ["run.gram_block=512", "run.x64=false"])
+    with pytest.raises(ConfigError, match="run.gram_inverse applies to KDPP only"):
+        load_config(write(tmp_path, TINY), ["run.gram_inverse=true", "algo.name='lspi'"])
+    with pytest.raises(ConfigError, match="run.gram_inverse applies to float64 runs only"):
+        load_config(write(tmp_path, TINY), ["run.gram_inverse=true", "run.x64=false"])
     cfg = load_config(write(tmp_path, TINY), ["run.triangular_solve='blocked'",
-                                              "run.cholesky='blocked'", "run.gram_block=32"])
+                                              "run.cholesky='blocked'", "run.gram_block=32",
+                                              "run.gram_inverse=true"])
     from kdpp_jax.train import build_learner
 
     learner = build_learner(cfg)
     assert (learner.solve, learner.factor, learner.gram_block) == ("blocked", "blocked", 32)
+    assert learner.gram_inverse
+    assert not build_learner(load_config(write(tmp_path, TINY))).gram_inverse
 
 
 def test_kept_factor_is_dpp_in_float64_only(tmp_path):

@@ -9,6 +9,7 @@ from conftest import jit_grow, np_product_gram
 from kdpp_jax.dictionary import empty_dictionary
 from kdpp_jax.gram import GRAM_BLOCK, extend_gram, stored_gram
 from kdpp_jax.kernels import KernelParams
+from kdpp_jax.linalg import lower_inverse
 from kdpp_jax.rollout import Transitions
 from kdpp_jax.samples import append_samples, empty_store
 
@@ -37,10 +38,12 @@ def np_whitened_gram(d, store):
     return p @ p.T
 
 
+@pytest.mark.parametrize("inverse", [False, True])
 @pytest.mark.parametrize("capacity, block", [(120, 8), (64, 16)])
-def test_extended_gram_matches_recomputation(x64, rng, capacity, block):
+def test_extended_gram_matches_recomputation(x64, rng, capacity, block, inverse):
     """Three rounds of (new samples, new points), with several blocks of new points per round
-    and, at capacity 64, a dictionary that fills up part-way through a round."""
+    and, at capacity 64, a dictionary that fills up part-way through a round; with ``inverse``
+    every solve is a product with the grown factor's inverse (``run.gram_inverse``)."""
     d = empty_dictionary(capacity, 3, 2, jnp.float64)
     store = empty_store(256, 3, jnp.float64)
     gram = jnp.zeros((capacity, capacity))
@@ -54,7 +57,9 @@ def test_extended_gram_matches_recomputation(x64, rng, capacity, block):
         d1, info = jit_grow(d, tr.obs, codes[tr.action], jnp.ones(60, bool), PARAMS, 1e-2,
                             1e-8)
         assert int(info.added) > block or int(d1.count) == capacity  # several blocks
-        gram = _extend_gram(gram, d1, d.count, store, codes, PARAMS, chunk_size=32, block=block)
+        inv = lower_inverse(d1.chol) if inverse else None
+        gram = _extend_gram(gram, d1, d.count, store, codes, PARAMS, chunk_size=32, block=block,
+                            inv=inv)
         d = d1
         full = _stored_gram(d, store, codes, PARAMS, chunk_size=32)
         np.testing.assert_allclose(gram, full, rtol=0, atol=1e-10 * float(jnp.abs(full).max()))
@@ -65,14 +70,15 @@ def test_extended_gram_matches_recomputation(x64, rng, capacity, block):
     assert int(d.count) == capacity or capacity == 120
 
 
-def _learner_after_iterations(gram_block, iterations=4):
+def _learner_after_iterations(gram_block, iterations=4, gram_inverse=False):
     from envs.arm import PlanarArm
     from kdpp_jax.learner import LearnerConfig, make_learner
 
     cfg = LearnerConfig(num_trajectories=4, steps_per_trajectory=12, test_steps=12,
                         max_iterations=iterations, dictionary_capacity=160, chunk_size=32,
                         state_length_scale=1.0)
-    learner = make_learner(PlanarArm(3), cfg, dtype=jnp.float64, gram_block=gram_block)
+    learner = make_learner(PlanarArm(3), cfg, dtype=jnp.float64, gram_block=gram_block,
+                           gram_inverse=gram_inverse)
     assert learner.incremental_gram
     step = jax.jit(learner.iteration)
     state, added = learner.init(), []
@@ -109,3 +115,31 @@ def test_gram_block_changes_rounding_only(x64):
                     for s in (a, b))
     np.testing.assert_allclose(psi_a, psi_b, rtol=0, atol=1e-6 * float(jnp.abs(psi_a).max()))
 
+
+
+@pytest.mark.parametrize("gram_block", [8, GRAM_BLOCK])
+def test_gram_inverse_changes_rounding_only(x64, gram_block):
+    """``run.gram_inverse``: the update's solves as products with the grown factor's inverse give
+    the recomputed P P^T, and the same dictionary, G and preferences as the solves (several
+    update steps per iteration at 8 new points a step)."""
+    learner, a, _ = _learner_after_iterations(gram_block)
+    inverse, b, _ = _learner_after_iterations(gram_block, gram_inverse=True)
+    assert inverse.gram_inverse and not learner.gram_inverse
+    full = inverse.full_gram(b)
+    np.testing.assert_allclose(b.gram, full, rtol=0, atol=1e-10 * float(jnp.abs(full).max()))
+    assert int(a.dictionary.count) == int(b.dictionary.count)
+    np.testing.assert_allclose(a.gram, b.gram, rtol=0, atol=1e-11 * float(jnp.abs(a.gram).max()))
+    states = a.samples.obs[:int(a.samples.count)]
+    psi_a, psi_b = (learner.preferences_fn(s.dictionary, s.alpha, s.hyper.kernel)(states)
+                    for s in (a, b))
+    np.testing.assert_allclose(psi_a, psi_b, rtol=0, atol=1e-6 * float(jnp.abs(psi_a).max()))
+
+
+def test_gram_inverse_is_float64_only():
+    from envs.arm import PlanarArm
+    from kdpp_jax.learner import LearnerConfig, make_learner
+
+    cfg = LearnerConfig(num_trajectories=2, steps_per_trajectory=4, test_steps=4,
+                        max_iterations=2, dictionary_capacity=16, chunk_size=8)
+    with pytest.raises(ValueError, match="gram_inverse applies to float64 learners only"):
+        make_learner(PlanarArm(3), cfg, dtype=jnp.float32, gram_inverse=True)

@@ -13,6 +13,8 @@ from kdpp_jax.linalg import (
     blocked_lower_solve,
     blocked_lower_transposed_solve,
     cholesky_in_place,
+    factor_solve,
+    lower_inverse,
     lower_solve,
     uses_blocked,
 )
@@ -56,6 +58,22 @@ def test_lower_solve_forms_agree(x64, rng, monkeypatch):
             got = f(chol, b)
             np.testing.assert_allclose(got, ref if b.ndim == 2 else ref[:, 0], rtol=1e-11)
     assert diagonal_solves(monkeypatch, lambda: lower_solve(chol, rhs, HIGHEST, "blocked")) == 4
+
+
+@pytest.mark.parametrize("method", ["xla", "blocked"])
+def test_factor_inverse_solves_match_float64_reference(x64, rng, method):
+    """``lower_inverse`` (either solve form) and the products with it (``run.gram_inverse``)
+    give the solves of a float64 reference; ``factor_solve`` without an inverse is the solve."""
+    chol, rhs = factor(rng, 70), rng.normal(size=(70, 9))
+    inv = lower_inverse(jnp.asarray(chol), HIGHEST, method)
+    np.testing.assert_allclose(inv, np.linalg.inv(chol), rtol=1e-11, atol=1e-12)
+    assert float(jnp.abs(jnp.triu(inv, 1)).max()) == 0.0  # lower triangular
+    for transpose, ref in ((False, np.linalg.solve(chol, rhs)),
+                           (True, np.linalg.solve(chol.T, rhs))):
+        for inv_ in (inv, None):
+            got = factor_solve(jnp.asarray(chol), jnp.asarray(rhs), HIGHEST, method, transpose,
+                               inv=inv_)
+            np.testing.assert_allclose(got, ref, rtol=1e-11, atol=1e-12)
 
 
 def test_float32_algorithm_selects_the_blocked_form(rng):
