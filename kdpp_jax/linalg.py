@@ -95,14 +95,39 @@ def lower_solve(chol, rhs, precision=HIGHEST, method: str = "xla",
     return solve(chol, rhs, precision)
 
 
-def lower_inverse(chol, precision=HIGHEST, method: str = "xla") -> jax.Array:
-    """``L^-1`` of a lower factor ``L (C, C)``: one solve against the identity (the form
-    ``method`` names). For many solves against one factor (the float64 update,
-    ``run.gram_inverse``): each is then one matmul (:func:`inverse_solve`), which a GPU runs at
-    its matmul rate where a narrow triangular solve ran at a few TFLOP/s. The inverse of a
-    triangular factor applied as a product has a forward error bound of the same order as a
-    substitution's, ``cond(L)`` times the rounding unit (the learner's L is that of
-    ``K_MM + jitter I``, ``cond(L)^2 = cond(K_MM)``); tested against the solves in float64."""
+#: rows of the diagonal blocks :func:`lower_inverse` inverts by a solve against the identity
+INVERSE_LEAF = 256
+
+
+def lower_inverse(chol, precision=HIGHEST, method: str = "xla",
+                  leaf: int | None = None) -> jax.Array:
+    """``L^-1`` of a lower factor ``L (C, C)``, by recursive halving:
+    ``[[A, 0], [B, D]]^-1 = [[A^-1, 0], [-D^-1 B A^-1, D^-1]]``, the two products as matmuls at
+    ``precision`` and the diagonal blocks of at most ``leaf`` rows inverted by one solve against
+    the identity (the form ``method`` names). About ``C^3 / 3`` FLOPs, nearly all in matmuls,
+    against ``C^3`` for one solve against the whole identity (:func:`lower_inverse_by_solve`).
+
+    For many solves against one factor (the float64 update, ``run.gram_inverse``): each is then
+    one matmul (:func:`inverse_solve`), which a GPU runs at its matmul rate where a narrow
+    triangular solve ran at a few TFLOP/s. The products with a triangular factor's inverse have a
+    forward error bound of the order of a substitution's, ``cond(L)`` times the rounding unit
+    (the learner's L is that of ``K_MM + jitter I``: ``cond(L)^2 = cond(K_MM)``); tested against
+    the solves and numpy's inverse in float64."""
+    leaf = INVERSE_LEAF if leaf is None else int(leaf)
+    c = chol.shape[0]
+    if c <= leaf:
+        return lower_inverse_by_solve(chol, precision, method)
+    h = -(-(c // 2) // 32) * 32 if c >= 64 else c // 2  # the split, a multiple of 32 if it can be
+    a_inv = lower_inverse(chol[:h, :h], precision, method, leaf)
+    d_inv = lower_inverse(chol[h:, h:], precision, method, leaf)
+    low = -jnp.matmul(d_inv, jnp.matmul(chol[h:, :h], a_inv, precision=precision),
+                      precision=precision)
+    top = jnp.concatenate([a_inv, jnp.zeros((h, c - h), chol.dtype)], axis=1)
+    return jnp.concatenate([top, jnp.concatenate([low, d_inv], axis=1)], axis=0)
+
+
+def lower_inverse_by_solve(chol, precision=HIGHEST, method: str = "xla") -> jax.Array:
+    """``L^-1`` by one solve against the identity (:func:`lower_solve`, the form ``method``)."""
     return lower_solve(chol, jnp.eye(chol.shape[0], dtype=chol.dtype), precision, method)
 
 

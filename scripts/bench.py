@@ -478,7 +478,12 @@ def bench_update(quick: bool) -> list[dict]:
                         info.ok)
 
             if learner.gram_inverse:
+                from kdpp_jax.linalg import lower_inverse_by_solve
+
                 parts["inverse of the grown factor"] = (inverse_jit, (d1,))
+                parts["(the inverse by one solve against the identity instead)"] = (
+                    jax.jit(lambda d: lower_inverse_by_solve(d.chol, learner.precision,
+                                                             learner.solve)), (d1,))
             parts["P P^T update (new samples, new points)"] = (
                 jax.jit(gram_update), (state, d1, samples, new, inv1))
             parts["targets + P y"] = (jax.jit(targets), (d1, state.alpha, samples, inv1))

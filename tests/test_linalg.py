@@ -15,6 +15,7 @@ from kdpp_jax.linalg import (
     cholesky_in_place,
     factor_solve,
     lower_inverse,
+    lower_inverse_by_solve,
     lower_solve,
     uses_blocked,
 )
@@ -60,13 +61,18 @@ def test_lower_solve_forms_agree(x64, rng, monkeypatch):
     assert diagonal_solves(monkeypatch, lambda: lower_solve(chol, rhs, HIGHEST, "blocked")) == 4
 
 
-@pytest.mark.parametrize("method", ["xla", "blocked"])
-def test_factor_inverse_solves_match_float64_reference(x64, rng, method):
-    """``lower_inverse`` (either solve form) and the products with it (``run.gram_inverse``)
-    give the solves of a float64 reference; ``factor_solve`` without an inverse is the solve."""
+@pytest.mark.parametrize("method, leaf", [("xla", 8), ("xla", 256), ("blocked", 16)])
+def test_factor_inverse_solves_match_float64_reference(x64, rng, method, leaf):
+    """``lower_inverse`` (recursive halving down to ``leaf`` rows: 8 gives four levels of 70
+    rows split unevenly, 256 one solve; either solve form at the leaves) and the products with
+    it (``run.gram_inverse``) give the solves of a float64 reference; ``factor_solve`` without an
+    inverse is the solve."""
     chol, rhs = factor(rng, 70), rng.normal(size=(70, 9))
-    inv = lower_inverse(jnp.asarray(chol), HIGHEST, method)
+    inv = jax.jit(lower_inverse, static_argnums=(1, 2, 3))(jnp.asarray(chol), HIGHEST, method,
+                                                          leaf)
     np.testing.assert_allclose(inv, np.linalg.inv(chol), rtol=1e-11, atol=1e-12)
+    np.testing.assert_allclose(lower_inverse_by_solve(jnp.asarray(chol)), np.linalg.inv(chol),
+                               rtol=1e-11, atol=1e-12)
     assert float(jnp.abs(jnp.triu(inv, 1)).max()) == 0.0  # lower triangular
     for transpose, ref in ((False, np.linalg.solve(chol, rhs)),
                            (True, np.linalg.solve(chol.T, rhs))):
