@@ -59,8 +59,8 @@ class RunConfig:
     #: any value gives the same G up to rounding (tested); above the dictionary's capacity it
     #: acts as the capacity. KDPP in float64 only (float32 recomputes the normal equations)
     gram_block: int = GRAM_BLOCK
-    #: form ``L^-1`` of the grown dictionary factor once per iteration (one solve against the
-    #: identity) and make every solve of the kept ``P P^T``'s update, of ``P y`` and of alpha a
+    #: form ``L^-1`` of the grown dictionary factor once per iteration (recursive halving, nearly
+    #: all matmuls) and make every solve of the kept ``P P^T``'s update, of ``P y`` and of alpha a
     #: product with it (:func:`kdpp_jax.linalg.lower_inverse`): on a GPU a matmul runs at its
     #: full rate where a narrow triangular solve did not (docs/performance.md, "The kept P P^T's
     #: block"). The same result up to rounding (tested); off until a GPU measures it. KDPP in

@@ -397,7 +397,7 @@ class Learner:
         return eqs, bad == 0, sq
 
     def factor_inverse(self, d: Dictionary):
-        """``L^-1`` of ``d``'s factor with ``gram_inverse`` (one solve against the identity,
+        """``L^-1`` of ``d``'s factor with ``gram_inverse`` (recursive halving,
         :func:`kdpp_jax.linalg.lower_inverse`), else None: the solves take the factor."""
         if not self.gram_inverse:
             return None

@@ -24,6 +24,10 @@ whose ``C^3 / 3`` FLOPs are matmuls but for the ``block x block`` diagonal facto
 panel solves against them. Why: with seeds vmapped, XLA factors a batch of large matrices, and
 a batched factorisation routine is built for small ones; the blocked form makes the batch a
 batched matmul. ``"xla"`` stays the default until a GPU says otherwise.
+
+:func:`lower_inverse` forms ``L^-1`` itself (recursive halving, nearly all matmuls), so that the
+many solves of one float64 update against one factor become products with it
+(:func:`factor_solve` with ``inv``; ``run.gram_inverse``, off by default until a GPU measures it).
 """
 
 from __future__ import annotations
