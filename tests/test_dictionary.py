@@ -1,4 +1,5 @@
 import functools
+import re
 
 import jax
 import jax.numpy as jnp
@@ -231,3 +232,41 @@ def test_pallas_probe_checks_agreement(x64, monkeypatch):
                       r"division by zero\)"):
         assert not dictionary.pallas_agrees("float64", interpret=True)
     dictionary.pallas_agrees.cache_clear()
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_growth_kernel_lowers_to_triton_without_boolean_constants(x64, capsys, dtype):
+    """The growth kernel lowered for a GPU's Triton compiler (on this CPU, through
+    ``jax.export``; the IR is printed by ``debug=True``) holds no boolean constants: Pallas'
+    Triton lowering typed a select between two Python scalars as booleans, which made float64
+    fail to compile on the GPU and float32 lose the buffer-full flag (README, "The dictionary").
+    Skipped where this jax cannot lower Pallas to Triton here."""
+    import jax.export
+    from jax.experimental import pallas as pl
+
+    import kdpp_jax.dictionary as dictionary
+
+    try:
+        from jax.experimental.pallas import triton as pl_triton
+    except ImportError:  # pragma: no cover - a jax without the Triton backend
+        pytest.skip("no Pallas Triton backend in this jax")
+
+    def call(s, offered, scalars):
+        def kernel(s_ref, offered_ref, scalars_ref, lb_ref, flags_ref):
+            lb_ref[...], flags_ref[...] = dictionary.block_ald(s_ref[...], offered_ref[...],
+                                                               scalars_ref[...])
+
+        b = s.shape[0]
+        out = (jax.ShapeDtypeStruct((b, b), s.dtype), jax.ShapeDtypeStruct((b,), s.dtype))
+        return pl.pallas_call(kernel, out_shape=out, debug=True,
+                              compiler_params=pl_triton.CompilerParams())(s, offered, scalars)
+
+    try:
+        jax.export.export(jax.jit(call), platforms=["cuda"])(
+            *dictionary.pallas_probe_block(dtype))
+    except Exception:  # noqa: BLE001 - the Triton custom call cannot be serialised: expected
+        pass
+    ir = capsys.readouterr().out
+    if "tt.func" not in ir:
+        pytest.skip("this jax did not lower the kernel to Triton IR here")
+    assert not re.search(r"constant (false|true)|value = (false|true)", ir)
