@@ -154,9 +154,10 @@ def block_ald(s, offered, scalars):
     return lb, flags
 
 
-def block_ald_pallas(s, offered, scalars, interpret: bool = False):
+def block_ald_pallas(s, offered, scalars, interpret: bool = False, **pallas_call_kwargs):
     """:func:`block_ald` as one GPU kernel (Pallas): the block's b sequential steps run on chip
-    instead of as b rounds of XLA kernels, each bound by launch latency."""
+    instead of as b rounds of XLA kernels, each bound by launch latency. ``pallas_call_kwargs``
+    go to ``pl.pallas_call`` (a test lowers it with Triton's compiler parameters and ``debug``)."""
     from jax.experimental import pallas as pl
 
     def kernel(s_ref, offered_ref, scalars_ref, lb_ref, flags_ref):
@@ -166,7 +167,8 @@ def block_ald_pallas(s, offered, scalars, interpret: bool = False):
 
     b = s.shape[0]
     out = (jax.ShapeDtypeStruct((b, b), s.dtype), jax.ShapeDtypeStruct((b,), s.dtype))
-    return pl.pallas_call(kernel, out_shape=out, interpret=interpret)(s, offered, scalars)
+    return pl.pallas_call(kernel, out_shape=out, interpret=interpret,
+                          **pallas_call_kwargs)(s, offered, scalars)
 
 
 def pallas_probe_block(dtype, b: int = GROWTH_BLOCK):

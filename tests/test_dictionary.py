@@ -242,7 +242,6 @@ def test_growth_kernel_lowers_to_triton_without_boolean_constants(x64, capsys, d
     fail to compile on the GPU and float32 lose the buffer-full flag (README, "The dictionary").
     Skipped where this jax cannot lower Pallas to Triton here."""
     import jax.export
-    from jax.experimental import pallas as pl
 
     import kdpp_jax.dictionary as dictionary
 
@@ -251,16 +250,8 @@ def test_growth_kernel_lowers_to_triton_without_boolean_constants(x64, capsys, d
     except ImportError:  # pragma: no cover - a jax without the Triton backend
         pytest.skip("no Pallas Triton backend in this jax")
 
-    def call(s, offered, scalars):
-        def kernel(s_ref, offered_ref, scalars_ref, lb_ref, flags_ref):
-            lb_ref[...], flags_ref[...] = dictionary.block_ald(s_ref[...], offered_ref[...],
-                                                               scalars_ref[...])
-
-        b = s.shape[0]
-        out = (jax.ShapeDtypeStruct((b, b), s.dtype), jax.ShapeDtypeStruct((b,), s.dtype))
-        return pl.pallas_call(kernel, out_shape=out, debug=True,
-                              compiler_params=pl_triton.CompilerParams())(s, offered, scalars)
-
+    call = functools.partial(dictionary.block_ald_pallas, debug=True,
+                             compiler_params=pl_triton.CompilerParams())
     try:
         jax.export.export(jax.jit(call), platforms=["cuda"])(
             *dictionary.pallas_probe_block(dtype))

@@ -108,13 +108,18 @@ def test_gram_block_changes_rounding_only(x64):
     dual weights of an ill-conditioned system, amplifies G's rounding: 4e-4 relative here)."""
     learner, a, _ = _learner_after_iterations(8)
     _, b, _ = _learner_after_iterations(512)
+    assert_same_up_to_rounding(learner, a, b)
+
+
+def assert_same_up_to_rounding(learner, a, b):
+    """States ``a`` and ``b`` of the same iterations: the same dictionary, kept G within 1e-11
+    and preferences at ``a``'s stored states within 1e-6 of their largest."""
     assert int(a.dictionary.count) == int(b.dictionary.count)
     np.testing.assert_allclose(a.gram, b.gram, rtol=0, atol=1e-11 * float(jnp.abs(a.gram).max()))
     states = a.samples.obs[:int(a.samples.count)]
     psi_a, psi_b = (learner.preferences_fn(s.dictionary, s.alpha, s.hyper.kernel)(states)
                     for s in (a, b))
     np.testing.assert_allclose(psi_a, psi_b, rtol=0, atol=1e-6 * float(jnp.abs(psi_a).max()))
-
 
 
 @pytest.mark.parametrize("gram_block", [8, GRAM_BLOCK])
@@ -127,12 +132,7 @@ def test_gram_inverse_changes_rounding_only(x64, gram_block):
     assert inverse.gram_inverse and not learner.gram_inverse
     full = inverse.full_gram(b)
     np.testing.assert_allclose(b.gram, full, rtol=0, atol=1e-10 * float(jnp.abs(full).max()))
-    assert int(a.dictionary.count) == int(b.dictionary.count)
-    np.testing.assert_allclose(a.gram, b.gram, rtol=0, atol=1e-11 * float(jnp.abs(a.gram).max()))
-    states = a.samples.obs[:int(a.samples.count)]
-    psi_a, psi_b = (learner.preferences_fn(s.dictionary, s.alpha, s.hyper.kernel)(states)
-                    for s in (a, b))
-    np.testing.assert_allclose(psi_a, psi_b, rtol=0, atol=1e-6 * float(jnp.abs(psi_a).max()))
+    assert_same_up_to_rounding(learner, a, b)
 
 
 def test_gram_inverse_is_float64_only():
