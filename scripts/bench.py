@@ -23,6 +23,10 @@ Parts (all side by side on the same device, whose name heads the output):
   factor and extending it (``algo.incremental_factor``), side by side, with the weights'
   relative difference and XLA's memory analysis of each (the state donated, as ``kdpp-train``
   runs it).
+* ``lspi`` (not in the default set): the pieces of one LSPI iteration (``LSPI_SIZES``: the 40 and
+  100-DOF configs at the stores of their last iterations, float64): one grid-kernel evaluation,
+  the dual LSTD-Q system with the greedy policy reading the next states' kernel rows (the
+  learner's) against the policy evaluating its own, the LU solve, the Bellman residual.
 * ``envs``: environment throughput (``scripts/bench_envs.py``).
 * ``e2e``: ``kdpp-train`` wall time per iteration and to success, one seed and 10 seeds.
 * ``seeds`` (not in the default set): 10 seeds in one program against one seed, every seed running
@@ -749,6 +753,91 @@ def factor_of_store(learner, state):
     return state._replace(factor=state.factor.at[:k, :k].set(chol))
 
 
+LSPI_SIZES = [("arm40 late", "configs/arm40.toml", 40960, 2048),
+              ("arm100 late", "configs/arm100.toml", 51200, 2048)]
+QUICK_LSPI_SIZES = [("small", "configs/arm10.toml", 2048, 512)]
+
+
+def bench_lspi(quick: bool, names=None) -> list[dict]:
+    """The pieces of one LSPI iteration of a config (float64, its grid and one-hot actions) at a
+    store of N random samples: one grid-kernel evaluation (chunk x N), the dual LSTD-Q system with
+    the greedy policy reading the next states' kernel rows (the learner's) and with the policy
+    evaluating them itself (one kernel evaluation more per chunk), the LU solve and the Bellman
+    residual. ``names``: only the sizes of these names (``--sizes``)."""
+    import jax
+    import jax.numpy as jnp
+
+    from kdpp_jax.baselines.lspi import (
+        dual_bellman_residual,
+        dual_greedy_actions,
+        lstdq_dual_solve,
+        lstdq_dual_system,
+    )
+    from kdpp_jax.config import load_config
+    from kdpp_jax.samples import SampleStore
+    from kdpp_jax.train import build_learner
+
+    rows = part_rows()
+    sizes = QUICK_LSPI_SIZES if quick else LSPI_SIZES
+    if names:
+        sizes = [z for z in LSPI_SIZES + QUICK_LSPI_SIZES if z[0] in names]
+    for name, path, n, chunk in sizes:
+        cfg = load_config(ROOT / path, ["algo.name=lspi", f"kdpp.chunk_size={chunk}",
+                                        "algo.max_dual_gb=1000"])
+        learner = build_learner(cfg)
+        grid, table, gamma, ridge = (learner.state_grid, learner.action_table, cfg.kdpp.gamma,
+                                     learner.algo.ridge)
+        ds, na = grid.centers.shape[0], table.shape[0]
+        rng = np.random.default_rng(0)
+        low, high = np.asarray(grid.centers.min(1)), np.asarray(grid.centers.max(1))
+        obs = rng.uniform(low, high, (n, ds))
+        nxt = np.clip(obs + 0.05 * (high - low) * rng.normal(size=(n, ds)), low, high)
+        store = SampleStore(jnp.asarray(obs), jnp.asarray(rng.integers(0, na, n), jnp.int32),
+                            jnp.asarray(rng.normal(size=n)), jnp.asarray(nxt),
+                            jnp.asarray(n, jnp.int32))
+        c = jnp.asarray(rng.normal(size=n) / n)
+        kern = learner.state_kernel
+
+        def system(store, c, shared):
+            k = kern(store)
+            pi = dual_greedy_actions(k, store, c, table, learner.precision)
+            return lstdq_dual_system(store, k, table, pi if shared else (lambda x: pi(x)),
+                                     gamma, ridge, chunk, learner.precision)[:2]
+
+        pieces = {
+            "grid kernel, one chunk": jax.jit(lambda store: kern(store)(store.obs[:chunk])),
+            "system, policy from the kernel rows": jax.jit(lambda st, c: system(st, c, True)),
+            "system, policy evaluating its own": jax.jit(lambda st, c: system(st, c, False)),
+            "LU solve": jax.jit(lstdq_dual_solve),
+            "Bellman residual": jax.jit(lambda st, c: dual_bellman_residual(
+                st, c, kern(st), table, gamma, chunk, learner.precision)),
+        }
+        out, by_part = {}, {}
+        for part, f in pieces.items():
+            args = ((store,) if part.startswith("grid") else out["system"] if part == "LU solve"
+                    else (store, c))
+            t, first = timeit(f, *args, repeats=1 if quick else 2, budget_s=30.0)
+            res = f(*args)
+            if part.startswith("system"):
+                out.setdefault("system", res)  # the LU solve's input
+                out[part] = np.asarray(res[0])
+            flops = {"grid kernel, one chunk": 2 * chunk * n * ds * grid.centers.shape[1],
+                     "LU solve": 2 * n ** 3 / 3}.get(part)
+            by_part[part] = dict(bench="lspi", size=name, config=path, n=n, state_dim=ds,
+                                 actions=na, chunk_size=chunk, part=part, seconds=t,
+                                 first_call_s=first, tflops=flops / t / 1e12 if flops else None)
+            rows.append(by_part[part])
+            print(f"  lspi {name} N={n} ds={ds} {part:38s} {t * 1e3:10.1f} ms", file=sys.stderr,
+                  flush=True)
+            del res
+        shared, own = "system, policy from the kernel rows", "system, policy evaluating its own"
+        by_part[shared]["rel_diff_vs_own"] = float(np.abs(out[shared] - out[own]).max()
+                                                   / np.abs(out[own]).max())
+        by_part[shared]["speedup_vs_own"] = by_part[own]["seconds"] / by_part[shared]["seconds"]
+        del out, store
+    return rows
+
+
 def bench_dpp(quick: bool) -> list[dict]:
     """The last iteration of the 10-DOF arm's DPP, refactoring against the kept factor."""
     import jax
@@ -1039,6 +1128,17 @@ def print_tables(device, ceilings, rows):
                   f"{r['seconds']:.2f} | {'-' if sq is None else f'{sq:.2f}'} | "
                   f"{r.get('speedup_vs_refactor', 1.0):.2f}x | "
                   f"{r.get('rel_diff_vs_refactor', 0.0):.1e} |")
+    lspi = [r for r in rows if r["bench"] == "lspi"]
+    if lspi:
+        print("\nLSPI iteration pieces (float64, random stores)")
+        print("\n| size | N | state dims | actions | part | time (ms) | TFLOP/s | note |")
+        print("|" + "---|" * 8)
+        for r in lspi:
+            note = (f"{r['speedup_vs_own']:.2f}x the policy evaluating its own, rel. diff "
+                    f"{r['rel_diff_vs_own']:.1e}" if "speedup_vs_own" in r else "")
+            tf = "-" if r["tflops"] is None else f"{r['tflops']:.3g}"
+            print(f"| {r['size']} | {r['n']} | {r['state_dim']} | {r['actions']} | {r['part']} | "
+                  f"{r['seconds'] * 1e3:.1f} | {tf} | {note} |")
     upd = [r for r in rows if r["bench"] == "update"]
     if upd:
         s = upd[0]
@@ -1138,7 +1238,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     parts = set(args.parts.split(","))
     unknown = parts - {"ceilings", "prefs", "update", "linalg", "klspi", "scale", "envs", "e2e",
-                       "seeds", "dpp"}
+                       "seeds", "dpp", "lspi"}
     if unknown:
         p.error(f"unknown parts {sorted(unknown)}")
 
@@ -1206,6 +1306,8 @@ def run_parts(args, parts, ceilings: dict) -> None:
         bench_scale(args.quick)
     if "dpp" in parts:
         bench_dpp(args.quick)
+    if "lspi" in parts:
+        bench_lspi(args.quick, args.sizes.split(",") if args.sizes else None)
     if "envs" in parts:
         import bench_envs
 

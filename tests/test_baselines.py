@@ -494,6 +494,29 @@ def test_dual_lstdq_equals_primal_lstdq(x64, rng):
     np.testing.assert_allclose(c_lspi, c, rtol=1e-12, atol=1e-12)
 
 
+def test_lstdq_system_evaluates_the_grid_kernel_twice_per_chunk(x64, rng):
+    """LSPI's greedy policy takes the next states' kernel rows that K'_pi needs: two grid-kernel
+    evaluations per chunk (the states', the next states'), not three, and the same system as the
+    policy evaluated on its own."""
+    store, state_grid, table, _, _ = random_problem(rng)
+    kernel = store_state_kernel(store.obs, state_grid)
+    calls = []
+
+    def counted(states):
+        calls.append(states.shape)
+        return kernel(states)
+
+    c0 = jnp.where(store.mask, jnp.asarray(rng.normal(size=32)), 0.0)
+    pi = dual_greedy_actions(counted, store, c0, table)
+    shared = jax.jit(lambda: lstdq_dual_system(store, counted, table, pi, 0.9, 1e-2, 8))()
+    assert len(calls) == 2  # traced once: the while loop's body
+    separate = jax.jit(lambda: lstdq_dual_system(store, counted, table, lambda s: pi(s), 0.9,
+                                                 1e-2, 8))()
+    assert len(calls) == 2 + 3
+    for a, b in zip(shared, separate, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-14, atol=0)
+
+
 # --- a finite MDP: exact Q^pi and Q* -------------------------------------------------------------
 
 GAMMA = 0.9

@@ -252,6 +252,22 @@ def test_dpp_bench_rows(x64):
     assert kept["speedup_vs_refactor"] == ref["seconds"] / kept["seconds"]
 
 
+def test_lspi_bench_rows(x64, monkeypatch):
+    """Every piece once, on a config's own grid; the two system forms agree, the speed-up is the
+    rows' own ratio."""
+    import bench
+
+    monkeypatch.setattr(bench, "QUICK_LSPI_SIZES", [("tiny", "configs/arm4.toml", 256, 128)])
+    rows = bench.bench_lspi(quick=True)
+    assert [r["part"] for r in rows] == [
+        "grid kernel, one chunk", "system, policy from the kernel rows",
+        "system, policy evaluating its own", "LU solve", "Bellman residual"]
+    assert all(r["seconds"] > 0 and r["n"] == 256 and r["state_dim"] == 4 for r in rows)
+    shared, own = rows[1], rows[2]
+    assert shared["rel_diff_vs_own"] < 1e-14
+    assert shared["speedup_vs_own"] == own["seconds"] / shared["seconds"]
+
+
 def test_bench_stopped_by_sigterm_writes_the_rows_measured(tmp_path):
     """``timeout`` ends a long GPU call with SIGTERM: the JSON then holds every row printed so far
     (marked partial) instead of nothing."""

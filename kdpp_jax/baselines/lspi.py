@@ -98,12 +98,28 @@ from kdpp_jax.samples import (
 # Dual LSTD-Q (LSPI on the grid features)
 
 
+class DualGreedyPolicy(NamedTuple):
+    """The greedy policy of ``Q = sum_m c_m k(., x_m)``: called on ``states (n, ds)``, the
+    ``(n,)`` int32 greedy actions; :meth:`from_state_kernel` gives them from the states' kernel
+    rows against the store, ``(n, N)``, when the caller has those rows already."""
+
+    state_kernel: Callable
+    weights: jax.Array  # (|A|, N): c with the action factor folded in
+    precision: Any = HIGHEST
+
+    def from_state_kernel(self, k_states: jax.Array) -> jax.Array:
+        q = jnp.matmul(k_states, self.weights.T, precision=self.precision)
+        return jnp.argmax(q, axis=-1).astype(jnp.int32)
+
+    def __call__(self, states: jax.Array) -> jax.Array:
+        return self.from_state_kernel(self.state_kernel(states))
+
+
 def dual_greedy_actions(state_kernel: Callable, store: SampleStore, c, action_table,
-                        precision=HIGHEST) -> Callable:
+                        precision=HIGHEST) -> DualGreedyPolicy:
     """``states (n, ds) -> (n,)`` int32, the greedy policy of ``Q = sum_m c_m k(., x_m)``."""
     w = dual_action_weights(c, store.action, action_table, store.mask)
-    return lambda s: jnp.argmax(dual_preferences(state_kernel, s, w, precision), axis=-1).astype(
-        jnp.int32)
+    return DualGreedyPolicy(state_kernel, w, precision)
 
 
 def lstdq_dual_system(store: SampleStore, state_kernel: Callable, action_table,
@@ -116,7 +132,10 @@ def lstdq_dual_system(store: SampleStore, state_kernel: Callable, action_table,
       store: the padded sample store, capacity N (a multiple of ``chunk_size``); also the basis.
       state_kernel: ``states (n, ds) -> (n, N)`` kernel against the store's states.
       action_table: ``(|A|, |A|)`` action factor K_A.
-      next_action_fn: ``states (n, ds) -> (n,)`` int32, the policy pi evaluated.
+      next_action_fn: ``states (n, ds) -> (n,)`` int32, the policy pi evaluated. A
+        :class:`DualGreedyPolicy` (LSPI's) takes the next states' kernel rows that K'_pi needs
+        anyway, so each chunk evaluates the grid kernel twice, not three times (each evaluation
+        is a pass over ``(chunk, N)`` per state dimension: most of an LSPI iteration at 40 DOF).
       gamma, ridge: discount and lambda.
     Returns:
       ``system (N, N)`` (identity on padded rows and columns), ``rhs (N,)`` (rewards, 0 on padding)
@@ -129,9 +148,13 @@ def lstdq_dual_system(store: SampleStore, state_kernel: Callable, action_table,
     def body(carry):
         i, system, finite = carry
         obs, act, _, nxt, valid = store_chunk(store, i, chunk_size)
-        pi_next = next_action_fn(nxt)  # (c,)
+        ks_next = state_kernel(nxt)  # (c, N)
+        if isinstance(next_action_fn, DualGreedyPolicy):
+            pi_next = next_action_fn.from_state_kernel(ks_next)  # (c,)
+        else:
+            pi_next = next_action_fn(nxt)
         k = state_kernel(obs) * action_table[act][:, store.action]  # (c, N) rows of K
-        k_next = state_kernel(nxt) * action_table[pi_next][:, store.action]  # rows of K'_pi
+        k_next = ks_next * action_table[pi_next][:, store.action]  # rows of K'_pi
         block = jnp.where(valid[:, None] & mask[None, :], k - gamma * k_next, 0.0)
         system = jax.lax.dynamic_update_slice_in_dim(system, block, i * chunk_size, axis=0)
         return i + 1, system, finite & jnp.all(jnp.isfinite(block))
