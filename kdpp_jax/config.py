@@ -100,6 +100,12 @@ class AlgoConfig:
     policy_iterations: int = 1
     #: LSPI/KLSPI: the LSTD-Q regulariser lambda
     ridge: float = 1e-4
+    #: LSPI: "matrix" forms the N x N state kernel K_s(S, S) of the stored samples once per fit
+    #: (one grid-kernel pass; the system's rows, the greedy policy on the next states and the
+    #: Bellman residual read it), "stream" evaluates the kernel chunk by chunk where each needs it
+    #: (three passes) and holds one N x N array less; "auto" (the default): "matrix" when its
+    #: estimate (3.25 N^2) fits ``max_dual_gb``, else "stream"
+    state_gram: str = "auto"
     #: DPP/LSPI: the largest estimated peak memory of the N x N dual system, in 10^9 bytes; above
     #: it the run is reported intractable instead of started
     max_dual_gb: float = 40.0
@@ -276,6 +282,8 @@ def _check_range(cfg: Config) -> None:
     need(a.feature_scale in ("peak", "unit"), "algo.feature_scale", "must be 'peak' or 'unit'")
     need(1 <= a.policy_iterations <= 1000, "algo.policy_iterations", "must lie in [1, 1000]")
     need(a.ridge > 0.0, "algo.ridge", "must be > 0")
+    need(a.state_gram in ("auto", "matrix", "stream"), "algo.state_gram",
+         "must be 'auto', 'matrix' or 'stream'")
     need(a.max_dual_gb > 0.0, "algo.max_dual_gb", "must be > 0")
     need(a.num_block_sizes >= 1, "algo.num_block_sizes", "must be >= 1")
     need(0 <= a.jitter_tries <= 20, "algo.jitter_tries", "must lie in [0, 20]")

@@ -758,12 +758,30 @@ LSPI_SIZES = [("arm40 late", "configs/arm40.toml", 40960, 2048),
 QUICK_LSPI_SIZES = [("small", "configs/arm10.toml", 2048, 512)]
 
 
+def lspi_fit_times(t: dict) -> tuple[float, float, float] | None:
+    """From one size's ``{part: seconds}`` of :func:`bench_lspi`: the system and Bellman residual
+    from the state-kernel matrix (the matrix included), streamed, and streamed with the policy
+    evaluating its own kernel rows; None if a part is missing (a stopped run)."""
+    need = ("state-kernel matrix", "system from the matrix", "Bellman residual from the matrix",
+            "system, policy from the kernel rows", "Bellman residual, streamed",
+            "system, policy evaluating its own")
+    if not all(k in t for k in need):
+        return None
+    residual = t["Bellman residual, streamed"]
+    return (t["state-kernel matrix"] + t["system from the matrix"]
+            + t["Bellman residual from the matrix"],
+            t["system, policy from the kernel rows"] + residual,
+            t["system, policy evaluating its own"] + residual)
+
+
 def bench_lspi(quick: bool, names=None) -> list[dict]:
-    """The pieces of one LSPI iteration of a config (float64, its grid and one-hot actions) at a
-    store of N random samples: one grid-kernel evaluation (chunk x N), the dual LSTD-Q system with
-    the greedy policy reading the next states' kernel rows (the learner's) and with the policy
-    evaluating them itself (one kernel evaluation more per chunk), the LU solve and the Bellman
-    residual. ``names``: only the sizes of these names (``--sizes``)."""
+    """The pieces of one LSPI iteration of a config (float64, its grid and actions) at a store of
+    N samples (random walks of the config's trajectory length, stored in order as the rollouts
+    store them): one grid-kernel evaluation (chunk x N); the state-kernel matrix K_s(S, S)
+    (``algo.state_gram = "matrix"``) and the dual LSTD-Q system from it; the system streamed, with
+    the greedy policy reading the next states' kernel rows and with the policy evaluating its own
+    (one kernel evaluation more per chunk); the LU solve; the Bellman residual from the matrix and
+    streamed. ``names``: only the sizes of these names (``--sizes``)."""
     import jax
     import jax.numpy as jnp
 
@@ -772,6 +790,7 @@ def bench_lspi(quick: bool, names=None) -> list[dict]:
         dual_greedy_actions,
         lstdq_dual_solve,
         lstdq_dual_system,
+        stored_state_gram,
     )
     from kdpp_jax.config import load_config
     from kdpp_jax.samples import SampleStore
@@ -790,51 +809,78 @@ def bench_lspi(quick: bool, names=None) -> list[dict]:
         ds, na = grid.centers.shape[0], table.shape[0]
         rng = np.random.default_rng(0)
         low, high = np.asarray(grid.centers.min(1)), np.asarray(grid.centers.max(1))
-        obs = rng.uniform(low, high, (n, ds))
-        nxt = np.clip(obs + 0.05 * (high - low) * rng.normal(size=(n, ds)), low, high)
+        steps = cfg.kdpp.steps_per_trajectory  # random walks stored trajectory by trajectory
+        walks = np.empty((-(-n // steps), steps + 1, ds))
+        walks[:, 0] = rng.uniform(low, high, (walks.shape[0], ds))
+        for t in range(steps):
+            walks[:, t + 1] = np.clip(walks[:, t] + 0.05 * (high - low)
+                                      * rng.normal(size=(walks.shape[0], ds)), low, high)
+        obs = walks[:, :-1].reshape(-1, ds)[:n]
+        nxt = walks[:, 1:].reshape(-1, ds)[:n]
         store = SampleStore(jnp.asarray(obs), jnp.asarray(rng.integers(0, na, n), jnp.int32),
                             jnp.asarray(rng.normal(size=n)), jnp.asarray(nxt),
                             jnp.asarray(n, jnp.int32))
         c = jnp.asarray(rng.normal(size=n) / n)
         kern = learner.state_kernel
 
-        def system(store, c, shared):
-            k = kern(store)
-            pi = dual_greedy_actions(k, store, c, table, learner.precision)
-            return lstdq_dual_system(store, k, table, pi if shared else (lambda x: pi(x)),
-                                     gamma, ridge, chunk, learner.precision)[:2]
+        prec = learner.precision
 
-        pieces = {
-            "grid kernel, one chunk": jax.jit(lambda store: kern(store)(store.obs[:chunk])),
-            "system, policy from the kernel rows": jax.jit(lambda st, c: system(st, c, True)),
-            "system, policy evaluating its own": jax.jit(lambda st, c: system(st, c, False)),
-            "LU solve": jax.jit(lstdq_dual_solve),
-            "Bellman residual": jax.jit(lambda st, c: dual_bellman_residual(
-                st, c, kern(st), table, gamma, chunk, learner.precision)),
-        }
+        def system(store, c, form, gram=None):
+            k = kern(store)
+            pi = dual_greedy_actions(k, store, c, table, prec)
+            policy = (lambda x: pi(x)) if form == "own" else pi
+            return lstdq_dual_system(store, k, table, policy, gamma, ridge, chunk, prec, gram,
+                                     learner.next_piece)[:2]
+
+        def residual(store, c, gram=None):
+            return dual_bellman_residual(store, c, kern(store), table, gamma, chunk, prec,
+                                         learner.next_piece, gram)
+
+        # (part, function, its arguments from the results so far)
+        pieces = [
+            ("grid kernel, one chunk", jax.jit(lambda st: kern(st)(st.obs[:chunk])),
+             lambda out: (store,)),
+            ("state-kernel matrix", jax.jit(lambda st: stored_state_gram(st, kern(st), chunk)),
+             lambda out: (store,)),
+            ("system from the matrix", jax.jit(lambda st, c, g: system(st, c, "matrix", g)),
+             lambda out: (store, c, out["state-kernel matrix"])),
+            ("system, policy from the kernel rows", jax.jit(lambda st, c: system(st, c, "rows")),
+             lambda out: (store, c)),
+            ("system, policy evaluating its own", jax.jit(lambda st, c: system(st, c, "own")),
+             lambda out: (store, c)),
+            ("LU solve", jax.jit(lstdq_dual_solve), lambda out: out["system from the matrix"]),
+            ("Bellman residual from the matrix", jax.jit(residual),
+             lambda out: (store, c, out["state-kernel matrix"])),
+            ("Bellman residual, streamed", jax.jit(residual), lambda out: (store, c)),
+        ]
         out, by_part = {}, {}
-        for part, f in pieces.items():
-            args = ((store,) if part.startswith("grid") else out["system"] if part == "LU solve"
-                    else (store, c))
+        for part, f, inputs in pieces:
+            args = inputs(out)
             t, first = timeit(f, *args, repeats=1 if quick else 2, budget_s=30.0)
             res = f(*args)
-            if part.startswith("system"):
-                out.setdefault("system", res)  # the LU solve's input
-                out[part] = np.asarray(res[0])
             flops = {"grid kernel, one chunk": 2 * chunk * n * ds * grid.centers.shape[1],
                      "LU solve": 2 * n ** 3 / 3}.get(part)
-            by_part[part] = dict(bench="lspi", size=name, config=path, n=n, state_dim=ds,
-                                 actions=na, chunk_size=chunk, part=part, seconds=t,
-                                 first_call_s=first, tflops=flops / t / 1e12 if flops else None)
-            rows.append(by_part[part])
+            row = by_part[part] = dict(
+                bench="lspi", size=name, config=path, n=n, state_dim=ds, actions=na,
+                chunk_size=chunk, part=part, seconds=t, first_call_s=first,
+                tflops=flops / t / 1e12 if flops else None)
+            if part.startswith("system") and part != "system from the matrix":
+                ref = out["system from the matrix"][0]
+                row["rel_diff_vs_matrix"] = float(jnp.max(jnp.abs(res[0] - ref))
+                                                  / jnp.max(jnp.abs(ref)))
+                row["matrix_speedup"] = t / by_part["system from the matrix"]["seconds"]
+            elif part == "Bellman residual, streamed":
+                ref = np.asarray(out["Bellman residual from the matrix"])
+                row["rel_diff_vs_matrix"] = float(np.abs(np.asarray(res) - ref).max()
+                                                  / np.abs(ref).max())
+                row["matrix_speedup"] = t / by_part["Bellman residual from the matrix"]["seconds"]
+            else:
+                out[part] = res
+            rows.append(row)
             print(f"  lspi {name} N={n} ds={ds} {part:38s} {t * 1e3:10.1f} ms", file=sys.stderr,
                   flush=True)
             del res
-        shared, own = "system, policy from the kernel rows", "system, policy evaluating its own"
-        by_part[shared]["rel_diff_vs_own"] = float(np.abs(out[shared] - out[own]).max()
-                                                   / np.abs(out[own]).max())
-        by_part[shared]["speedup_vs_own"] = by_part[own]["seconds"] / by_part[shared]["seconds"]
-        del out, store
+        del out
     return rows
 
 
@@ -1134,11 +1180,21 @@ def print_tables(device, ceilings, rows):
         print("\n| size | N | state dims | actions | part | time (ms) | TFLOP/s | note |")
         print("|" + "---|" * 8)
         for r in lspi:
-            note = (f"{r['speedup_vs_own']:.2f}x the policy evaluating its own, rel. diff "
-                    f"{r['rel_diff_vs_own']:.1e}" if "speedup_vs_own" in r else "")
+            note = (f"{r['matrix_speedup']:.2f}x the matrix's time, rel. diff "
+                    f"{r['rel_diff_vs_matrix']:.1e}" if "matrix_speedup" in r else "")
             tf = "-" if r["tflops"] is None else f"{r['tflops']:.3g}"
             print(f"| {r['size']} | {r['n']} | {r['state_dim']} | {r['actions']} | {r['part']} | "
                   f"{r['seconds'] * 1e3:.1f} | {tf} | {note} |")
+        for size in dict.fromkeys(r["size"] for r in lspi):
+            t = {r["part"]: r["seconds"] for r in lspi if r["size"] == size}
+            forms = lspi_fit_times(t)
+            if forms:
+                m, rows_, own = forms
+                print(f"\n{size}: the fit's kernel pieces (system + Bellman residual), from the "
+                      f"matrix {m * 1e3:.1f} ms (with the matrix itself), streamed "
+                      f"{rows_ * 1e3:.1f} ms ({rows_ / m:.2f}x), streamed with the policy "
+                      f"evaluating its own {own * 1e3:.1f} ms ({own / m:.2f}x); the LU "
+                      f"{t['LU solve'] * 1e3:.1f} ms besides")
     upd = [r for r in rows if r["bench"] == "update"]
     if upd:
         s = upd[0]

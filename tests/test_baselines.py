@@ -517,6 +517,75 @@ def test_lstdq_system_evaluates_the_grid_kernel_twice_per_chunk(x64, rng):
         np.testing.assert_allclose(a, b, rtol=1e-14, atol=0)
 
 
+def test_lstdq_system_from_the_state_kernel_matrix(x64, rng):
+    """With K_s(S, S) formed once (one evaluation of chunk rows), each chunk evaluates the grid
+    kernel only at the next states that are not the next row's state (a trajectory end, the
+    chunk's last row), and the system and the Bellman residual are the streamed ones."""
+    from kdpp_jax.baselines.lspi import stored_state_gram
+
+    n, steps = 20, 5  # four 5-step trajectories, stored in order; capacity 32, chunks of 8
+    obs = rng.uniform([-1.0, 0.0], [1.0, 2.0], size=(n, 2))
+    nxt = np.concatenate([obs[1:], obs[:1]])
+    nxt[steps - 1::steps] = rng.uniform([-1.0, 0.0], [1.0, 2.0], size=(n // steps, 2))
+    store = padded_store(obs, rng.integers(0, 9, n), rng.normal(size=n), nxt, 32)
+    _, state_grid, table, _, _ = random_problem(rng)
+    kernel = store_state_kernel(store.obs, state_grid)
+    calls = []
+
+    def counted(states):
+        calls.append(states.shape[0])
+        return kernel(states)
+
+    c0 = jnp.where(store.mask, jnp.asarray(rng.normal(size=32)), 0.0)
+    pi = dual_greedy_actions(counted, store, c0, table)
+
+    @jax.jit
+    def both():
+        gram = stored_state_gram(store, counted, 8)
+        streamed = lstdq_dual_system(store, counted, table, pi, 0.9, 1e-2, 8)
+        matrix = lstdq_dual_system(store, counted, table, pi, 0.9, 1e-2, 8, state_gram=gram,
+                                   next_piece=4)
+        res = [dual_bellman_residual(store, c0, counted, table, 0.9, 8, next_piece=4,
+                                     state_gram=g) for g in (None, gram)]
+        return gram, streamed, matrix, res
+
+    gram, streamed, matrix, res = both()
+    # the matrix (8 rows), the streamed system (8, 8), the matrix's system (the next states in
+    # pieces of 4), the streamed residual (8 rows, its next states in 4s), the matrix's (4s only)
+    assert calls == [8, 8, 8, 4, 8, 4, 4]
+    np.testing.assert_allclose(gram[:n], np.asarray(kernel(store.obs[:n])), rtol=1e-14)
+    assert not np.any(np.asarray(gram[n:]))
+    for a, b in zip(matrix, streamed, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(res[1], res[0], rtol=1e-13)
+
+
+def test_lspi_state_gram_forms_learn_the_same(x64):
+    """algo.state_gram: "matrix" and "stream" give the same weights and metrics to rounding;
+    "auto" takes the matrix where its estimate (one N x N array more) fits max_dual_gb, else
+    streams; "matrix" where it does not fit is intractable."""
+    cfg = LearnerConfig(**dict(TINY_KDPP, max_iterations=3))
+    runs = {}
+    for form in ("matrix", "stream"):
+        learner = LspiLearner(PlanarArm(2), cfg, AlgoConfig(state_gram=form), dtype=jnp.float64)
+        assert learner.state_gram_matrix == (form == "matrix")
+        runs[form] = learner, seed0_iterations(learner, 3)
+    (mat, got), (stream, want) = runs["matrix"], runs["stream"]
+    n = cfg.store_capacity
+    assert mat.peak_bytes_estimate - stream.peak_bytes_estimate == n * n * 8
+    for (w0, m0), (w1, m1) in zip(want, got, strict=True):
+        np.testing.assert_allclose(w1, w0, rtol=1e-9, atol=1e-12 * np.abs(w0).max())
+        for key in ("test_return", "target_rms", "fit_residual", "samples"):
+            np.testing.assert_allclose(m1[key], m0[key], rtol=1e-9)
+    between = (stream.peak_bytes_estimate + n * n * 4) / 1e9  # fits streamed, not the matrix
+    assert LspiLearner(PlanarArm(2), cfg, AlgoConfig(), dtype=jnp.float64).state_gram_matrix
+    assert not LspiLearner(PlanarArm(2), cfg, AlgoConfig(max_dual_gb=between),
+                           dtype=jnp.float64).state_gram_matrix
+    with pytest.raises(Intractable, match="algo.max_dual_gb"):
+        LspiLearner(PlanarArm(2), cfg, AlgoConfig(max_dual_gb=between, state_gram="matrix"),
+                    dtype=jnp.float64)
+
+
 # --- a finite MDP: exact Q^pi and Q* -------------------------------------------------------------
 
 GAMMA = 0.9

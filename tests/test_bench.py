@@ -253,19 +253,30 @@ def test_dpp_bench_rows(x64):
 
 
 def test_lspi_bench_rows(x64, monkeypatch):
-    """Every piece once, on a config's own grid; the two system forms agree, the speed-up is the
-    rows' own ratio."""
+    """Every piece once, on a config's own grid; the streamed systems and residual agree with
+    the matrix's, the ratios are the rows' own, and the fit's sums add the right pieces."""
     import bench
 
     monkeypatch.setattr(bench, "QUICK_LSPI_SIZES", [("tiny", "configs/arm4.toml", 256, 128)])
     rows = bench.bench_lspi(quick=True)
-    assert [r["part"] for r in rows] == [
-        "grid kernel, one chunk", "system, policy from the kernel rows",
-        "system, policy evaluating its own", "LU solve", "Bellman residual"]
+    by = {r["part"]: r for r in rows}
+    assert list(by) == [
+        "grid kernel, one chunk", "state-kernel matrix", "system from the matrix",
+        "system, policy from the kernel rows", "system, policy evaluating its own", "LU solve",
+        "Bellman residual from the matrix", "Bellman residual, streamed"]
     assert all(r["seconds"] > 0 and r["n"] == 256 and r["state_dim"] == 4 for r in rows)
-    shared, own = rows[1], rows[2]
-    assert shared["rel_diff_vs_own"] < 1e-14
-    assert shared["speedup_vs_own"] == own["seconds"] / shared["seconds"]
+    for part, ref in (("system, policy from the kernel rows", "system from the matrix"),
+                      ("system, policy evaluating its own", "system from the matrix"),
+                      ("Bellman residual, streamed", "Bellman residual from the matrix")):
+        assert by[part]["rel_diff_vs_matrix"] < 1e-12
+        assert by[part]["matrix_speedup"] == by[part]["seconds"] / by[ref]["seconds"]
+    t = {p: r["seconds"] for p, r in by.items()}
+    matrix, streamed, own = bench.lspi_fit_times(t)
+    assert matrix == (t["state-kernel matrix"] + t["system from the matrix"]
+                      + t["Bellman residual from the matrix"])
+    assert own - streamed == (t["system, policy evaluating its own"]
+                              - t["system, policy from the kernel rows"])
+    assert bench.lspi_fit_times({"LU solve": 1.0}) is None
 
 
 def test_bench_stopped_by_sigterm_writes_the_rows_measured(tmp_path):

@@ -71,7 +71,12 @@ from kdpp_jax.baselines.dpp_linear import (
     keep_state_on_fault,
     samples_finite,
 )
-from kdpp_jax.baselines.features import dual_action_weights, dual_preferences
+from kdpp_jax.baselines.features import (
+    check_dual_tractable,
+    dual_action_weights,
+    dual_peak_bytes,
+    dual_preferences,
+)
 from kdpp_jax.blocks import dictionary_block_sizes, on_leading_block
 from kdpp_jax.dictionary import (
     Dictionary,
@@ -122,8 +127,40 @@ def dual_greedy_actions(state_kernel: Callable, store: SampleStore, c, action_ta
     return DualGreedyPolicy(state_kernel, w, precision)
 
 
+def stored_state_gram(store: SampleStore, state_kernel: Callable, chunk_size: int) -> jax.Array:
+    """``K_s(S, S)``, the state kernel among the stored states, ``(N, N)``, built ``chunk_size``
+    rows at a time (one grid-kernel pass); rows past the count are 0 (its columns there are the
+    kernel against the padding's states, which every reader masks)."""
+    n = store.capacity
+    num_chunks = filled_chunks(store, chunk_size)
+
+    def body(carry):
+        i, gram = carry
+        obs, _, _, _, valid = store_chunk(store, i, chunk_size)
+        rows = jnp.where(valid[:, None], state_kernel(obs), 0.0)
+        return i + 1, jax.lax.dynamic_update_slice_in_dim(gram, rows, i * chunk_size, axis=0)
+
+    init = (jnp.zeros((), jnp.int32), jnp.zeros((n, n), store.reward.dtype))
+    return jax.lax.while_loop(lambda c: c[0] < num_chunks, body, init)[1]
+
+
+def chunk_state_rows(store: SampleStore, i, chunk_size: int, state_kernel: Callable,
+                     state_gram: jax.Array | None, next_piece: int | None):
+    """The state-kernel rows of chunk ``i``'s states and next states against the store,
+    ``(chunk, N)`` each. With ``state_gram`` (:func:`stored_state_gram`) the states' rows are
+    its rows and the next states' come from the next row where the next state is that row's state
+    (:func:`kdpp_jax.samples.next_state_values`, ``next_piece`` rows evaluated at a time; None:
+    every next state evaluated); without it both are evaluated."""
+    obs, _, _, nxt, valid = store_chunk(store, i, chunk_size)
+    if state_gram is None:
+        return state_kernel(obs), state_kernel(nxt)
+    ks = jax.lax.dynamic_slice_in_dim(state_gram, i * chunk_size, chunk_size, axis=0)
+    return ks, next_state_values(obs, nxt, valid, ks, state_kernel, next_piece)
+
+
 def lstdq_dual_system(store: SampleStore, state_kernel: Callable, action_table,
-                      next_action_fn: Callable, gamma, ridge, chunk_size: int, precision=HIGHEST):
+                      next_action_fn: Callable, gamma, ridge, chunk_size: int, precision=HIGHEST,
+                      state_gram: jax.Array | None = None, next_piece: int | None = None):
     """The dual LSTD-Q system ``K - gamma K'_pi + lambda I`` and its right-hand side r.
 
     Built ``chunk_size`` rows at a time: row n of K'_pi needs only pi(s'_n).
@@ -137,6 +174,9 @@ def lstdq_dual_system(store: SampleStore, state_kernel: Callable, action_table,
         anyway, so each chunk evaluates the grid kernel twice, not three times (each evaluation
         is a pass over ``(chunk, N)`` per state dimension: most of an LSPI iteration at 40 DOF).
       gamma, ridge: discount and lambda.
+      state_gram, next_piece: :func:`stored_state_gram` of ``store``, if formed: the rows of K
+        and K'_pi then come from it (:func:`chunk_state_rows`), and the chunks evaluate the grid
+        kernel only at the next states that are not the next row's state (trajectory ends).
     Returns:
       ``system (N, N)`` (identity on padded rows and columns), ``rhs (N,)`` (rewards, 0 on padding)
       and whether both are finite.
@@ -147,13 +187,13 @@ def lstdq_dual_system(store: SampleStore, state_kernel: Callable, action_table,
 
     def body(carry):
         i, system, finite = carry
-        obs, act, _, nxt, valid = store_chunk(store, i, chunk_size)
-        ks_next = state_kernel(nxt)  # (c, N)
+        _, act, _, nxt, valid = store_chunk(store, i, chunk_size)
+        ks, ks_next = chunk_state_rows(store, i, chunk_size, state_kernel, state_gram, next_piece)
         if isinstance(next_action_fn, DualGreedyPolicy):
             pi_next = next_action_fn.from_state_kernel(ks_next)  # (c,)
         else:
             pi_next = next_action_fn(nxt)
-        k = state_kernel(obs) * action_table[act][:, store.action]  # (c, N) rows of K
+        k = ks * action_table[act][:, store.action]  # (c, N) rows of K
         k_next = ks_next * action_table[pi_next][:, store.action]  # rows of K'_pi
         block = jnp.where(valid[:, None] & mask[None, :], k - gamma * k_next, 0.0)
         system = jax.lax.dynamic_update_slice_in_dim(system, block, i * chunk_size, axis=0)
@@ -174,10 +214,13 @@ def lstdq_dual_solve(system, rhs) -> jax.Array:
 
 
 def lspi_dual_policy_iteration(store: SampleStore, c, state_kernel: Callable, action_table, gamma,
-                               ridge, iterations: int, chunk_size: int, precision=HIGHEST):
+                               ridge, iterations: int, chunk_size: int, precision=HIGHEST,
+                               state_gram: jax.Array | None = None,
+                               next_piece: int | None = None):
     """``iterations`` rounds of: pi = greedy w.r.t. Q_c, c = dual LSTD-Q of pi, over the whole
     of ``store`` (:class:`LspiLearner` passes the leading block that holds the samples,
-    :func:`~kdpp_jax.baselines.dpp_linear.fit_on_leading_block`).
+    :func:`~kdpp_jax.baselines.dpp_linear.fit_on_leading_block`). ``state_gram``,
+    ``next_piece``: as :func:`lstdq_dual_system` takes them (one matrix serves every round).
 
     A non-finite solution stops the update (c stays at the last finite one). Returns
     ``(c, all solutions finite, all systems finite)``."""
@@ -186,7 +229,7 @@ def lspi_dual_policy_iteration(store: SampleStore, c, state_kernel: Callable, ac
         c, ok, system_ok = carry
         pi = dual_greedy_actions(state_kernel, store, c, action_table, precision)
         system, rhs, finite = lstdq_dual_system(store, state_kernel, action_table, pi, gamma, ridge,
-                                                chunk_size, precision)
+                                                chunk_size, precision, state_gram, next_piece)
         new_c = lstdq_dual_solve(system, rhs)
         good = finite & jnp.all(jnp.isfinite(new_c))
         return jnp.where(good, new_c, c), ok & jnp.all(jnp.isfinite(new_c)), system_ok & finite
@@ -195,20 +238,22 @@ def lspi_dual_policy_iteration(store: SampleStore, c, state_kernel: Callable, ac
 
 
 def bellman_residual_sums(store: SampleStore, q_fn: Callable, gamma, chunk_size: int, dtype,
-                          next_piece: int | None = None):
+                          next_piece: int | None = None, q_chunk: Callable | None = None):
     """Sums over stored samples of ``b_n^2`` and ``(Q(x_n) - b_n)^2`` with the backed-up target
     ``b_n = r_n + gamma max_a Q(s'_n, a)``; ``q_fn(states (n, ds)) -> (n, |A|)`` (chunked).
 
     ``next_piece``: with it, ``Q(s'_n, .)`` is the chunk's next row of ``Q(s, .)`` where the next
     state is that row's state, and only the rest are evaluated, ``next_piece`` rows at a time
     (:func:`kdpp_jax.samples.next_state_values`; :func:`~kdpp_jax.samples.next_state_piece` of
-    the chunk bounds them): one ``q_fn`` pass per chunk instead of two. None: every row's."""
+    the chunk bounds them): one ``q_fn`` pass per chunk instead of two. None: every row's.
+    ``q_chunk(i) -> (chunk, |A|)``, if given, is ``Q(s, .)`` on chunk i's states (from rows the
+    caller has); ``q_fn`` then serves the next states alone."""
     num_chunks = filled_chunks(store, chunk_size)
 
     def body(carry):
         i, target_sq, residual_sq = carry
         obs, act, rew, nxt, valid = store_chunk(store, i, chunk_size)
-        q_s = q_fn(obs)
+        q_s = q_fn(obs) if q_chunk is None else q_chunk(i)
         q_sa = jnp.take_along_axis(q_s, act[:, None], axis=1)[:, 0]
         q_next = next_state_values(obs, nxt, valid, q_s, q_fn, next_piece)
         b = rew + gamma * jnp.max(q_next, axis=-1)
@@ -222,12 +267,19 @@ def bellman_residual_sums(store: SampleStore, q_fn: Callable, gamma, chunk_size:
 
 
 def dual_bellman_residual(store: SampleStore, c, state_kernel: Callable, action_table, gamma,
-                          chunk_size: int, precision=HIGHEST, next_piece: int | None = None):
-    """:func:`bellman_residual_sums` for the dual Q of ``c`` over the stored samples."""
+                          chunk_size: int, precision=HIGHEST, next_piece: int | None = None,
+                          state_gram: jax.Array | None = None):
+    """:func:`bellman_residual_sums` for the dual Q of ``c`` over the stored samples; with
+    ``state_gram`` (:func:`stored_state_gram`) Q at the stored states comes from its rows."""
     w = dual_action_weights(c, store.action, action_table, store.mask)  # (A, N)
+
+    def q_chunk(i):  # Q(s, .) on chunk i's states from the matrix's rows
+        ks = jax.lax.dynamic_slice_in_dim(state_gram, i * chunk_size, chunk_size, axis=0)
+        return jnp.matmul(ks, w.T, precision=precision)
+
     return bellman_residual_sums(
         store, lambda x: dual_preferences(state_kernel, x, w, precision), gamma, chunk_size,
-        c.dtype, next_piece)
+        c.dtype, next_piece, None if state_gram is None else q_chunk)
 
 
 def relative_residual(target_sq, residual_sq) -> jax.Array:
@@ -241,6 +293,22 @@ class LspiLearner(DualGridLearner):
     ``tol`` and the length scales are unused."""
 
     name = "lspi"
+    #: N x N arrays of the peak-memory estimate with the state-kernel matrix: the streamed
+    #: form's 2.25 (the system and the copy its LU runs in) and the matrix
+    MATRIX_SQUARE_ARRAYS = 3.25
+
+    def __init__(self, env: Any, config: LearnerConfig, algo, precision=HIGHEST,
+                 dtype=jnp.float32):
+        super().__init__(env, config, algo, precision, dtype)  # tractable when streamed
+        args = (self.name, self.feature_count, config.store_capacity, config.chunk_size,
+                self.dtype.itemsize)
+        fits = dual_peak_bytes(*args[2:], self.MATRIX_SQUARE_ARRAYS) <= algo.max_dual_gb * 1e9
+        #: whether a fit forms the state kernel K_s(S, S) once (``algo.state_gram``)
+        self.state_gram_matrix = algo.state_gram == "matrix" or (algo.state_gram == "auto"
+                                                                 and fits)
+        if self.state_gram_matrix:  # "matrix" that does not fit raises Intractable here
+            self.peak_bytes_estimate = check_dual_tractable(*args, algo.max_dual_gb,
+                                                            self.MATRIX_SQUARE_ARRAYS)
 
     def iteration(self, state: DualState, key: jax.Array):
         """Collect, store, ``policy_iterations`` rounds of greedy + dual LSTD-Q, greedy test."""
@@ -250,11 +318,13 @@ class LspiLearner(DualGridLearner):
 
         def fit(store, weights):  # on the leading block ``store`` that holds the samples
             kern = self.state_kernel(store)
+            gram = (stored_state_gram(store, kern, c.chunk_size) if self.state_gram_matrix
+                    else None)
             new_weights, solution_ok, system_ok = lspi_dual_policy_iteration(
                 store, weights, kern, self.action_table, h.gamma, self.algo.ridge,
-                self.algo.policy_iterations, c.chunk_size, prec)
+                self.algo.policy_iterations, c.chunk_size, prec, gram, self.next_piece)
             sums = dual_bellman_residual(store, new_weights, kern, self.action_table, h.gamma,
-                                         c.chunk_size, prec, self.next_piece)
+                                         c.chunk_size, prec, self.next_piece, gram)
             return new_weights, (solution_ok, system_ok, sums)
 
         weights, (solution_ok, system_ok, (target_sq, residual_sq)) = fit_on_leading_block(
