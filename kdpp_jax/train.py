@@ -624,10 +624,20 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
     try:
         if stop:  # Ctrl-C during compilation or loading
             raise Interrupted(start, stop[0])
-        state, success_at = run_batched(learner, state, seed_keys, cfg.kdpp.max_iterations,
-                                        on_iteration, start_iteration=start,
-                                        success_at=success_at, after_iteration=after_iteration,
-                                        memory_limit=memory_limit)
+        def run():
+            return run_batched(learner, state, seed_keys, cfg.kdpp.max_iterations, on_iteration,
+                               start_iteration=start, success_at=success_at,
+                               after_iteration=after_iteration, memory_limit=memory_limit)
+
+        try:
+            state, success_at = run()
+        except DoesNotFit as e:  # nothing ran; LSPI's "auto" can drop its state-kernel matrix
+            fallback = getattr(learner, "fall_back_to_streaming", None)
+            if fallback is None or not fallback():
+                raise
+            print(f"{label}: note: with the state-kernel matrix {e}; streaming the kernel "
+                  f"instead (algo.state_gram = 'auto'; 'stream' asks for it)")
+            state, success_at = run()
     except DoesNotFit as e:
         n = learner.config.store_capacity
         f = int(getattr(learner, "feature_count", 0))

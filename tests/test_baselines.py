@@ -1201,6 +1201,36 @@ def test_kdpp_train_reports_intractable_and_bad_names(tmp_path, capsys, restore_
     assert "algo.ridge must be > 0" in capsys.readouterr().err
 
 
+def test_kdpp_train_streams_when_the_matrix_does_not_fit_the_device(tmp_path, capsys,
+                                                                    restore_x64, monkeypatch):
+    """LSPI with algo.state_gram = "auto" whose compiled iteration with the state-kernel matrix
+    is above the device's memory streams instead (one note line) and runs; "matrix" asked for is
+    reported intractable."""
+    from kdpp_jax import train
+
+    built = []
+    build = train.build_learner
+    monkeypatch.setattr(train, "build_learner", lambda c: built.append(build(c)) or built[-1])
+    monkeypatch.setattr(train, "device_memory_bytes", lambda: 10**6)
+    # XLA's figure of the program being checked: above the limit while the learner has the matrix
+    monkeypatch.setattr(train, "compiled_bytes",
+                        lambda step: 10**7 if built[-1].state_gram_matrix else 10**5)
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY_TOML)
+    out = tmp_path / "run"
+    args = [str(cfg), "--quiet", "--checkpoint-every", "0", "--set", "algo.name=lspi"]
+    assert train.main(args + ["--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "note: with the state-kernel matrix the compiled iteration needs 0.0 GB" in text
+    assert "streaming the kernel instead" in text
+    learner = built[-1]
+    assert not learner.state_gram_matrix and learner.trace_count == 2  # matrix, then streamed
+    assert json.loads((out / "summary.json").read_text())["status"] == "completed"
+    assert train.main(args + ["--out", str(tmp_path / "m"), "--set", "algo.state_gram=matrix"]) == 0
+    summary = json.loads((tmp_path / "m" / "summary.json").read_text())
+    assert summary["status"] == "intractable" and "compiled iteration needs" in summary["reason"]
+
+
 def test_kdpp_train_reports_a_compiled_program_too_big_for_the_device(tmp_path, capsys,
                                                                        restore_x64, monkeypatch):
     """Within algo.max_dual_gb by the estimate, but above what the device has by XLA's memory

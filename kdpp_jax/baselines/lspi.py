@@ -310,6 +310,19 @@ class LspiLearner(DualGridLearner):
             self.peak_bytes_estimate = check_dual_tractable(*args, algo.max_dual_gb,
                                                             self.MATRIX_SQUARE_ARRAYS)
 
+    def fall_back_to_streaming(self) -> bool:
+        """Streams the state kernel from now on if ``algo.state_gram = "auto"`` chose the matrix
+        (``kdpp-train`` asks when the compiled iteration with it exceeds the device's memory);
+        returns whether it changed anything. The next trace builds the streamed program."""
+        if not (self.state_gram_matrix and self.algo.state_gram == "auto"):
+            return False
+        self.state_gram_matrix = False
+        c = self.config
+        self.peak_bytes_estimate = dual_peak_bytes(c.store_capacity, c.chunk_size,
+                                                   self.dtype.itemsize, self.square_arrays(self.algo))
+        self.__dict__.pop("_compiled_steps", None)  # kdpp-train's compiled programs of the matrix
+        return True
+
     def iteration(self, state: DualState, key: jax.Array):
         """Collect, store, ``policy_iterations`` rounds of greedy + dual LSTD-Q, greedy test."""
         self.trace_count += 1
