@@ -2,6 +2,7 @@
 LSTD-Q solves against their primal forms, LSPI and KLSPI against exact Q^pi and Q* on a finite MDP,
 and the learners end to end (KDPP's interface, its t = 0 samples, ``kdpp-train``)."""
 
+import dataclasses
 import json
 import warnings
 
@@ -560,32 +561,6 @@ def test_lstdq_system_from_the_state_kernel_matrix(x64, rng):
     np.testing.assert_allclose(res[1], res[0], rtol=1e-13)
 
 
-def test_lspi_state_gram_forms_learn_the_same(x64):
-    """algo.state_gram: "matrix" and "stream" give the same weights and metrics to rounding;
-    "auto" takes the matrix where its estimate (one N x N array more) fits max_dual_gb, else
-    streams; "matrix" where it does not fit is intractable."""
-    cfg = LearnerConfig(**dict(TINY_KDPP, max_iterations=3))
-    runs = {}
-    for form in ("matrix", "stream"):
-        learner = LspiLearner(PlanarArm(2), cfg, AlgoConfig(state_gram=form), dtype=jnp.float64)
-        assert learner.state_gram_matrix == (form == "matrix")
-        runs[form] = learner, seed0_iterations(learner, 3)
-    (mat, got), (stream, want) = runs["matrix"], runs["stream"]
-    n = cfg.store_capacity
-    assert mat.peak_bytes_estimate - stream.peak_bytes_estimate == n * n * 8
-    for (w0, m0), (w1, m1) in zip(want, got, strict=True):
-        np.testing.assert_allclose(w1, w0, rtol=1e-9, atol=1e-12 * np.abs(w0).max())
-        for key in ("test_return", "target_rms", "fit_residual", "samples"):
-            np.testing.assert_allclose(m1[key], m0[key], rtol=1e-9)
-    between = (stream.peak_bytes_estimate + n * n * 4) / 1e9  # fits streamed, not the matrix
-    assert LspiLearner(PlanarArm(2), cfg, AlgoConfig(), dtype=jnp.float64).state_gram_matrix
-    assert not LspiLearner(PlanarArm(2), cfg, AlgoConfig(max_dual_gb=between),
-                           dtype=jnp.float64).state_gram_matrix
-    with pytest.raises(Intractable, match="algo.max_dual_gb"):
-        LspiLearner(PlanarArm(2), cfg, AlgoConfig(max_dual_gb=between, state_gram="matrix"),
-                    dtype=jnp.float64)
-
-
 # --- a finite MDP: exact Q^pi and Q* -------------------------------------------------------------
 
 GAMMA = 0.9
@@ -882,6 +857,35 @@ def test_bellman_residual_from_the_next_row_equals_every_row(baseline_runs, name
             np.testing.assert_allclose([t1, r1], [t0, r0], rtol=1e-12)
         np.testing.assert_allclose(metrics[-1]["fit_residual"], relative_residual(*want),
                                    rtol=1e-9)
+
+
+def test_lspi_state_gram_forms_learn_the_same(baseline_runs):
+    """algo.state_gram: the fixture's LSPI ("auto": the matrix, at this size) and "stream" give
+    the same weights and metrics to rounding; "auto" streams where the matrix's estimate (one
+    N x N array more) does not fit max_dual_gb; "matrix" there is intractable."""
+    mat, states, metrics = baseline_runs["lspi"]
+    assert mat.state_gram_matrix
+    cfg = mat.config
+    with enable_x64():
+        stream = make_baseline("lspi", PlanarArm(2), cfg,
+                               dataclasses.replace(ALGO, state_gram="stream"), dtype=jnp.float64)
+        assert not stream.state_gram_matrix
+        step, state = jax.jit(stream.iteration), stream.init()
+        for t in range(2):
+            state, m = step(state, train_keys(2, t)[0])
+            w0 = np.asarray(state.weights)
+            np.testing.assert_allclose(states[t].weights, w0, rtol=1e-9,
+                                       atol=1e-12 * np.abs(w0).max())
+            for key in ("test_return", "target_rms", "fit_residual", "samples"):
+                np.testing.assert_allclose(metrics[t][key], m[key], rtol=1e-9)
+    n = cfg.store_capacity
+    assert mat.peak_bytes_estimate - stream.peak_bytes_estimate == n * n * 8
+    between = (stream.peak_bytes_estimate + n * n * 4) / 1e9  # fits streamed, not the matrix
+    assert not LspiLearner(PlanarArm(2), cfg, AlgoConfig(max_dual_gb=between),
+                           dtype=jnp.float64).state_gram_matrix
+    with pytest.raises(Intractable, match="algo.max_dual_gb"):
+        LspiLearner(PlanarArm(2), cfg, AlgoConfig(max_dual_gb=between, state_gram="matrix"),
+                    dtype=jnp.float64)
 
 
 @pytest.mark.parametrize("name", ["dpp", "lspi", "klspi"])
