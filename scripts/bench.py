@@ -821,9 +821,7 @@ def bench_lspi(quick: bool, names=None) -> list[dict]:
                             jnp.asarray(rng.normal(size=n)), jnp.asarray(nxt),
                             jnp.asarray(n, jnp.int32))
         c = jnp.asarray(rng.normal(size=n) / n)
-        kern = learner.state_kernel
-
-        prec = learner.precision
+        kern, prec = learner.state_kernel, learner.precision
 
         def system(store, c, form, gram=None):
             k = kern(store)
