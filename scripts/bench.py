@@ -851,6 +851,9 @@ def bench_lspi(quick: bool, names=None) -> list[dict]:
              lambda out: (store, c, out["state-kernel matrix"])),
             ("Bellman residual, streamed", jax.jit(residual), lambda out: (store, c)),
         ]
+        streamed_forms = {"system, policy from the kernel rows": "system from the matrix",
+                          "system, policy evaluating its own": "system from the matrix",
+                          "Bellman residual, streamed": "Bellman residual from the matrix"}
         out, by_part = {}, {}
         for part, f, inputs in pieces:
             args = inputs(out)
@@ -862,16 +865,12 @@ def bench_lspi(quick: bool, names=None) -> list[dict]:
                 bench="lspi", size=name, config=path, n=n, state_dim=ds, actions=na,
                 chunk_size=chunk, part=part, seconds=t, first_call_s=first,
                 tflops=flops / t / 1e12 if flops else None)
-            if part.startswith("system") and part != "system from the matrix":
-                ref = out["system from the matrix"][0]
-                row["rel_diff_vs_matrix"] = float(jnp.max(jnp.abs(res[0] - ref))
-                                                  / jnp.max(jnp.abs(ref)))
-                row["matrix_speedup"] = t / by_part["system from the matrix"]["seconds"]
-            elif part == "Bellman residual, streamed":
-                ref = np.asarray(out["Bellman residual from the matrix"])
-                row["rel_diff_vs_matrix"] = float(np.abs(np.asarray(res) - ref).max()
-                                                  / np.abs(ref).max())
-                row["matrix_speedup"] = t / by_part["Bellman residual from the matrix"]["seconds"]
+            if part in streamed_forms:  # against the matrix form's result: the system, or
+                ref = streamed_forms[part]  # the residual's two sums
+                a, b = ((res[0], out[ref][0]) if part.startswith("system")
+                        else (jnp.asarray(res), jnp.asarray(out[ref])))
+                row["rel_diff_vs_matrix"] = float(jnp.max(jnp.abs(a - b)) / jnp.max(jnp.abs(b)))
+                row["matrix_speedup"] = t / by_part[ref]["seconds"]
             else:
                 out[part] = res
             rows.append(row)

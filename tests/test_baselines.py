@@ -495,18 +495,23 @@ def test_dual_lstdq_equals_primal_lstdq(x64, rng):
     np.testing.assert_allclose(c_lspi, c, rtol=1e-12, atol=1e-12)
 
 
+def counting(kernel):
+    """``kernel`` and the list of the row counts it is called (traced) with."""
+    calls = []
+
+    def counted(states):
+        calls.append(states.shape[0])
+        return kernel(states)
+
+    return counted, calls
+
+
 def test_lstdq_system_evaluates_the_grid_kernel_twice_per_chunk(x64, rng):
     """LSPI's greedy policy takes the next states' kernel rows that K'_pi needs: two grid-kernel
     evaluations per chunk (the states', the next states'), not three, and the same system as the
     policy evaluated on its own."""
     store, state_grid, table, _, _ = random_problem(rng)
-    kernel = store_state_kernel(store.obs, state_grid)
-    calls = []
-
-    def counted(states):
-        calls.append(states.shape)
-        return kernel(states)
-
+    counted, calls = counting(store_state_kernel(store.obs, state_grid))
     c0 = jnp.where(store.mask, jnp.asarray(rng.normal(size=32)), 0.0)
     pi = dual_greedy_actions(counted, store, c0, table)
     shared = jax.jit(lambda: lstdq_dual_system(store, counted, table, pi, 0.9, 1e-2, 8))()
@@ -531,12 +536,7 @@ def test_lstdq_system_from_the_state_kernel_matrix(x64, rng):
     store = padded_store(obs, rng.integers(0, 9, n), rng.normal(size=n), nxt, 32)
     _, state_grid, table, _, _ = random_problem(rng)
     kernel = store_state_kernel(store.obs, state_grid)
-    calls = []
-
-    def counted(states):
-        calls.append(states.shape[0])
-        return kernel(states)
-
+    counted, calls = counting(kernel)
     c0 = jnp.where(store.mask, jnp.asarray(rng.normal(size=32)), 0.0)
     pi = dual_greedy_actions(counted, store, c0, table)
 

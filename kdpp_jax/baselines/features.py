@@ -252,7 +252,13 @@ def dual_action_weights(c: jax.Array, basis_actions: jax.Array, action_table: ja
 def dual_preferences(state_kernel: Callable, states: jax.Array, weights: jax.Array,
                      precision=HIGHEST) -> jax.Array:
     """All-action values ``K_s(s, S_b) @ W^T`` of a batch of states, ``(n, ds) -> (n, |A|)``."""
-    return jnp.matmul(state_kernel(states), weights.T, precision=precision)
+    return dual_preferences_from_rows(state_kernel(states), weights, precision)
+
+
+def dual_preferences_from_rows(k_states: jax.Array, weights: jax.Array,
+                               precision=HIGHEST) -> jax.Array:
+    """:func:`dual_preferences` from the states' kernel rows ``(n, N)`` the caller has."""
+    return jnp.matmul(k_states, weights.T, precision=precision)
 
 
 def explicit_grid_features(states, actions, state_grid: RbfGrid, action_codes, mode: str,

@@ -76,6 +76,7 @@ from kdpp_jax.baselines.features import (
     dual_action_weights,
     dual_peak_bytes,
     dual_preferences,
+    dual_preferences_from_rows,
 )
 from kdpp_jax.blocks import dictionary_block_sizes, on_leading_block
 from kdpp_jax.dictionary import (
@@ -113,7 +114,7 @@ class DualGreedyPolicy(NamedTuple):
     precision: Any = HIGHEST
 
     def from_state_kernel(self, k_states: jax.Array) -> jax.Array:
-        q = jnp.matmul(k_states, self.weights.T, precision=self.precision)
+        q = dual_preferences_from_rows(k_states, self.weights, self.precision)
         return jnp.argmax(q, axis=-1).astype(jnp.int32)
 
     def __call__(self, states: jax.Array) -> jax.Array:
@@ -144,18 +145,9 @@ def stored_state_gram(store: SampleStore, state_kernel: Callable, chunk_size: in
     return jax.lax.while_loop(lambda c: c[0] < num_chunks, body, init)[1]
 
 
-def chunk_state_rows(store: SampleStore, i, chunk_size: int, state_kernel: Callable,
-                     state_gram: jax.Array | None, next_piece: int | None):
-    """The state-kernel rows of chunk ``i``'s states and next states against the store,
-    ``(chunk, N)`` each. With ``state_gram`` (:func:`stored_state_gram`) the states' rows are
-    its rows and the next states' come from the next row where the next state is that row's state
-    (:func:`kdpp_jax.samples.next_state_values`, ``next_piece`` rows evaluated at a time; None:
-    every next state evaluated); without it both are evaluated."""
-    obs, _, _, nxt, valid = store_chunk(store, i, chunk_size)
-    if state_gram is None:
-        return state_kernel(obs), state_kernel(nxt)
-    ks = jax.lax.dynamic_slice_in_dim(state_gram, i * chunk_size, chunk_size, axis=0)
-    return ks, next_state_values(obs, nxt, valid, ks, state_kernel, next_piece)
+def chunk_rows(a: jax.Array, i, chunk_size: int) -> jax.Array:
+    """Rows ``[i * chunk, (i + 1) * chunk)`` of ``a`` (a chunk of :func:`stored_state_gram`)."""
+    return jax.lax.dynamic_slice_in_dim(a, i * chunk_size, chunk_size, axis=0)
 
 
 def lstdq_dual_system(store: SampleStore, state_kernel: Callable, action_table,
@@ -175,8 +167,10 @@ def lstdq_dual_system(store: SampleStore, state_kernel: Callable, action_table,
         is a pass over ``(chunk, N)`` per state dimension: most of an LSPI iteration at 40 DOF).
       gamma, ridge: discount and lambda.
       state_gram, next_piece: :func:`stored_state_gram` of ``store``, if formed: the rows of K
-        and K'_pi then come from it (:func:`chunk_state_rows`), and the chunks evaluate the grid
-        kernel only at the next states that are not the next row's state (trajectory ends).
+        are its rows and those of K'_pi the next row's where the next state is that row's state
+        (:func:`kdpp_jax.samples.next_state_values`, ``next_piece`` rows evaluated at a time;
+        None: every next state evaluated), so the chunks evaluate the grid kernel only at
+        trajectory ends and their last rows.
     Returns:
       ``system (N, N)`` (identity on padded rows and columns), ``rhs (N,)`` (rewards, 0 on padding)
       and whether both are finite.
@@ -187,8 +181,12 @@ def lstdq_dual_system(store: SampleStore, state_kernel: Callable, action_table,
 
     def body(carry):
         i, system, finite = carry
-        _, act, _, nxt, valid = store_chunk(store, i, chunk_size)
-        ks, ks_next = chunk_state_rows(store, i, chunk_size, state_kernel, state_gram, next_piece)
+        obs, act, _, nxt, valid = store_chunk(store, i, chunk_size)
+        if state_gram is None:
+            ks, ks_next = state_kernel(obs), state_kernel(nxt)  # (c, N) each
+        else:
+            ks = chunk_rows(state_gram, i, chunk_size)
+            ks_next = next_state_values(obs, nxt, valid, ks, state_kernel, next_piece)
         if isinstance(next_action_fn, DualGreedyPolicy):
             pi_next = next_action_fn.from_state_kernel(ks_next)  # (c,)
         else:
@@ -274,8 +272,7 @@ def dual_bellman_residual(store: SampleStore, c, state_kernel: Callable, action_
     w = dual_action_weights(c, store.action, action_table, store.mask)  # (A, N)
 
     def q_chunk(i):  # Q(s, .) on chunk i's states from the matrix's rows
-        ks = jax.lax.dynamic_slice_in_dim(state_gram, i * chunk_size, chunk_size, axis=0)
-        return jnp.matmul(ks, w.T, precision=precision)
+        return dual_preferences_from_rows(chunk_rows(state_gram, i, chunk_size), w, precision)
 
     return bellman_residual_sums(
         store, lambda x: dual_preferences(state_kernel, x, w, precision), gamma, chunk_size,
@@ -300,15 +297,17 @@ class LspiLearner(DualGridLearner):
     def __init__(self, env: Any, config: LearnerConfig, algo, precision=HIGHEST,
                  dtype=jnp.float32):
         super().__init__(env, config, algo, precision, dtype)  # tractable when streamed
-        args = (self.name, self.feature_count, config.store_capacity, config.chunk_size,
-                self.dtype.itemsize)
-        fits = dual_peak_bytes(*args[2:], self.MATRIX_SQUARE_ARRAYS) <= algo.max_dual_gb * 1e9
+        #: the estimate streamed (``peak_bytes_estimate`` is the form's that runs)
+        self.streamed_bytes_estimate = self.peak_bytes_estimate
+        fits = (dual_peak_bytes(config.store_capacity, config.chunk_size, self.dtype.itemsize,
+                                self.MATRIX_SQUARE_ARRAYS) <= algo.max_dual_gb * 1e9)
         #: whether a fit forms the state kernel K_s(S, S) once (``algo.state_gram``)
         self.state_gram_matrix = algo.state_gram == "matrix" or (algo.state_gram == "auto"
                                                                  and fits)
         if self.state_gram_matrix:  # "matrix" that does not fit raises Intractable here
-            self.peak_bytes_estimate = check_dual_tractable(*args, algo.max_dual_gb,
-                                                            self.MATRIX_SQUARE_ARRAYS)
+            self.peak_bytes_estimate = check_dual_tractable(
+                self.name, self.feature_count, config.store_capacity, config.chunk_size,
+                self.dtype.itemsize, algo.max_dual_gb, self.MATRIX_SQUARE_ARRAYS)
 
     def fall_back_to_streaming(self) -> bool:
         """Streams the state kernel from now on if ``algo.state_gram = "auto"`` chose the matrix
@@ -317,9 +316,7 @@ class LspiLearner(DualGridLearner):
         if not (self.state_gram_matrix and self.algo.state_gram == "auto"):
             return False
         self.state_gram_matrix = False
-        c = self.config
-        self.peak_bytes_estimate = dual_peak_bytes(c.store_capacity, c.chunk_size,
-                                                   self.dtype.itemsize, self.square_arrays(self.algo))
+        self.peak_bytes_estimate = self.streamed_bytes_estimate
         self.__dict__.pop("_compiled_steps", None)  # kdpp-train's compiled programs of the matrix
         return True
 
