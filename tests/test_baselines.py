@@ -199,8 +199,9 @@ def test_unit_features_are_the_peak_features_with_a_rescaled_ridge(x64):
     for scale in ("peak", "unit"):
         sigma = 0.05 * (np.sqrt(d) if scale == "peak" else 1.0)
         cfg = LearnerConfig(**dict(TINY_KDPP, max_iterations=3, sigma=float(sigma)))
-        runs[scale] = seed0_iterations(DppLinearLearner(
-            PlanarArm(2), cfg, AlgoConfig(feature_scale=scale), dtype=jnp.float64), 3)
+        runs[scale] = seed0_iterations(DppLinearLearner(  # one leading block: less to compile
+            PlanarArm(2), cfg, AlgoConfig(feature_scale=scale, num_block_sizes=1),
+            dtype=jnp.float64), 3)
     peak, unit = runs["peak"], runs["unit"]
     assert d > 2.0  # (1.77^2 at the 2-joint arm): the two runs' kernels really differ
     for (w0, m0), (w1, m1) in zip(peak, unit, strict=True):
@@ -963,7 +964,8 @@ def test_dpp_with_the_kept_factor_equals_refactoring(x64):
     cfg = LearnerConfig(**dict(TINY_KDPP, max_iterations=4, chunk_size=16))
     runs = {}
     for inc in (False, True):
-        learner = DppLinearLearner(PlanarArm(2), cfg, AlgoConfig(incremental_factor=inc),
+        learner = DppLinearLearner(PlanarArm(2), cfg,  # two leading blocks, 48 and 96 rows
+                                   AlgoConfig(incremental_factor=inc, num_block_sizes=2),
                                    dtype=jnp.float64)
         runs[inc] = learner, seed0_iterations(learner, 4)
     (whole, want), (kept, got) = runs[False], runs[True]
@@ -1222,7 +1224,8 @@ def test_kdpp_train_streams_when_the_matrix_does_not_fit_the_device(tmp_path, ca
     cfg = tmp_path / "tiny.toml"
     cfg.write_text(TINY_TOML)
     out = tmp_path / "run"
-    args = [str(cfg), "--quiet", "--checkpoint-every", "0", "--set", "algo.name=lspi"]
+    args = [str(cfg), "--quiet", "--checkpoint-every", "0", "--set", "algo.name=lspi",
+            "--set", "algo.num_block_sizes=1"]  # one leading block: less to compile
     assert train.main(args + ["--out", str(out)]) == 0
     text = capsys.readouterr().out
     assert "note: with the state-kernel matrix the compiled iteration needs 0.0 GB" in text
@@ -1251,12 +1254,14 @@ def test_kdpp_train_reports_a_compiled_program_too_big_for_the_device(tmp_path, 
     cfg = tmp_path / "tiny.toml"
     cfg.write_text(TINY_TOML)
     out = tmp_path / "run"
-    assert train.main([str(cfg), "--quiet", "--out", str(out), "--set", "algo.name=dpp"]) == 0
+    one_block = ["--set", "algo.num_block_sizes=1"]  # less to compile
+    assert train.main([str(cfg), "--quiet", "--out", str(out), "--set", "algo.name=dpp",
+                       *one_block]) == 0
     line = capsys.readouterr().out.strip()
     assert limits and "the compiled iteration needs" in line and "more than the 0.0 GB" in line
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "intractable" and summary["dual_bytes"] > 10**5
     assert not (out / "metrics.jsonl").exists() and not list(out.glob("ckpt-*"))
     # KDPP is not checked (its memory is O(chunk x C + C^2))
-    assert train.main([str(cfg), "--quiet", "--out", str(tmp_path / "k")]) == 0
+    assert train.main([str(cfg), "--quiet", "--out", str(tmp_path / "k"), *one_block]) == 0
     assert len(limits) == 1

@@ -76,16 +76,19 @@ def test_learner_takes_the_task_space_observation():
 
 
 def test_capacity_does_not_change_learning(x64):
-    """Padding never changes a result: the same run at two dictionary capacities."""
+    """Padding never changes a result: the same run at two dictionary capacities, each solved on
+    its whole capacity (one leading block: the padding itself is what differs)."""
     cfg = dict(SMALL, max_iterations=3)
 
     def learner_for(capacity):
         return make_learner(PlanarArm(2), LearnerConfig(**dict(cfg, dictionary_capacity=capacity)),
-                            dtype=jnp.float64)
+                            dtype=jnp.float64, num_block_sizes=1)
 
     results = []
     for capacity in (128, 320):
-        state, metrics = run(learner_for(capacity), 3)
+        learner = learner_for(capacity)
+        assert learner.block_sizes == (capacity,)
+        state, metrics = run(learner, 3)
         results.append((state, metrics))
     (s1, m1), (s2, m2) = results
     m = int(s1.dictionary.count)
@@ -420,8 +423,10 @@ def test_per_update_schedule_explores_as_eta_explore_over_t():
     """The learner with ``explore_schedule = "per_update"`` draws, at t = 2, the samples that the
     constant schedule draws with eta_explore / 2; with eta_explore itself they differ."""
     cfg = dict(SMALL, eta_explore=0.8, max_iterations=3)
-    scheduled = make_learner(PlanarArm(3), LearnerConfig(**cfg, explore_schedule="per_update"))
-    constant = make_learner(PlanarArm(3), LearnerConfig(**cfg))
+    one_block = dict(num_block_sizes=1)  # the exploration alone is compared: less to compile
+    scheduled = make_learner(PlanarArm(3), LearnerConfig(**cfg, explore_schedule="per_update"),
+                             **one_block)
+    constant = make_learner(PlanarArm(3), LearnerConfig(**cfg), **one_block)
     key = jax.random.PRNGKey(3)
     runs = {}
     for name, learner, halve in (("scheduled", scheduled, False), ("halved", constant, True),
