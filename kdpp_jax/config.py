@@ -63,8 +63,9 @@ class RunConfig:
     #: all matmuls) and make every solve of the kept ``P P^T``'s update, of ``P y`` and of alpha a
     #: product with it (:func:`kdpp_jax.linalg.lower_inverse`): on a GPU a matmul runs at its
     #: full rate where a narrow triangular solve did not (docs/performance.md, "The kept P P^T's
-    #: block"). The same result up to rounding (tested); off until a GPU measures it. KDPP in
-    #: float64 only
+    #: block"). The same result up to rounding (tested). On an H100 the hand-size update took
+    #: 16.1 ms against 23.1 ms (docs/performance.md, 2026-12-21); off by default: slower on the
+    #: CPU and not yet measured end to end. KDPP in float64 only
     gram_inverse: bool = False
     #: run the whole learner in float64 (default; see README "Numerics": in float32 the whitened
     #: solve and the ALD test lose the accuracy the DPP recursion needs on CPU)
