@@ -334,3 +334,35 @@ def test_update_inputs_with_a_wider_chunk_hold_the_same_samples(x64):
     g0 = gram(x["d"], s0, x["codes"], x["params"], x["chunk"])
     g1 = gram(x["d"], s1, x["codes"], x["params"], wide["chunk"])
     np.testing.assert_allclose(g1, g0, rtol=0, atol=1e-12 * float(jnp.abs(g0).max()))
+
+
+@pytest.mark.parametrize("n", [1, 7, 16, 100])
+def test_arm_kinematics_forms_equal_the_float64_end_effector(n, rng):
+    """Every form of bench_arm_kinematics is the planar forward kinematics (float64 reference),
+    N prime, square and 1 included (the blocked form's uneven and trivial blocks)."""
+    import jax.numpy as jnp
+
+    import bench_arm_kinematics as bak
+
+    theta = rng.uniform(-np.pi / 2, np.pi / 2, size=(5, n))
+    phi = np.cumsum(theta, -1)
+    want = np.stack([np.cos(phi).sum(-1), np.sin(phi).sum(-1)], -1) / n
+    for name, fn in bak.FORMS.items():
+        got = np.asarray(fn(jnp.asarray(theta, jnp.float32)), np.float64)
+        np.testing.assert_allclose(got, want, atol=2e-6 * max(1.0, n / 16), err_msg=name)
+
+
+def test_arm_kinematics_bench_swaps_the_form_and_restores_it():
+    import bench_arm_kinematics as bak
+    from envs import arm
+
+    rows = bak.run(dofs=(6,), batches=(8,), steps=3, repeats=1, budget_s=0.0)
+    assert [r["form"] for r in rows] == list(bak.FORMS)
+    assert all(r["steps_per_s"] > 0 and r["batch"] == 8 for r in rows)
+    assert rows[0]["returns_rel_diff"] == 0.0  # the cumulative sum is the reference
+    assert all(r["returns_rel_diff"] < 1e-5 for r in rows)
+    assert arm.end_effector is bak.FORMS["cumsum"]
+    with pytest.raises(RuntimeError), bak.arm_kinematics(bak.sequential_sum):
+        assert arm.end_effector is bak.sequential_sum
+        raise RuntimeError
+    assert arm.end_effector is bak.FORMS["cumsum"]
