@@ -161,7 +161,9 @@ def test_learner_with_blocked_solves_learns_the_same(x64, monkeypatch):
                         state_length_scale=1.0)
     states = {}
     for solve in ("xla", "blocked"):
-        learner = make_learner(PlanarArm(3), cfg, dtype=jnp.float64, solve=solve, factor=solve)
+        learner = make_learner(PlanarArm(3), cfg, dtype=jnp.float64, solve=solve, factor=solve,
+                               num_block_sizes=1)  # the whole capacity: 12 blocks of 8
+        assert learner.block_sizes == (96,)
         step = jax.jit(learner.iteration)
         state = learner.init()
         for t in range(3):

@@ -32,8 +32,10 @@ SCRIPT = textwrap.dedent("""
                         state_length_scale=1.0)
     out = {}
     for k in (1, 4):
+        # one leading block: the whole capacity, as the sharded learner solves it
         learner = make_learner(PlanarArm(3), cfg, dtype=jnp.float64,
-                               mesh=None if k == 1 else data_mesh(k))
+                               mesh=None if k == 1 else data_mesh(k), num_block_sizes=1)
+        assert learner.block_sizes == (192,)
         seeds = 2
         keys = jax.random.split(jax.random.PRNGKey(3), seeds)
         rows, traces = [], []
