@@ -109,9 +109,12 @@ def kernel_action_codes(increments: np.ndarray, coding: str) -> np.ndarray:
 
 def end_effector(theta: jax.Array) -> jax.Array:
     """Planar forward kinematics with equal links summing to 1 m, ``(..., N) -> (..., 2)``."""
-    n = theta.shape[-1]
-    cumulative = jnp.cumsum(theta, axis=-1)
-    link = 1.0 / n
+    return end_effector_of_cumulative(jnp.cumsum(theta, axis=-1))
+
+
+def end_effector_of_cumulative(cumulative: jax.Array) -> jax.Array:
+    """:func:`end_effector` from the cumulative angles ``theta_1 + ... + theta_k``, ``(..., N)``."""
+    link = 1.0 / cumulative.shape[-1]
     return jnp.stack(
         [link * jnp.sum(jnp.cos(cumulative), -1), link * jnp.sum(jnp.sin(cumulative), -1)], -1
     )

@@ -25,8 +25,9 @@ Parts (all side by side on the same device, whose name heads the output):
   runs it).
 * ``lspi`` (not in the default set): the pieces of one LSPI iteration (``LSPI_SIZES``: the 40 and
   100-DOF configs at the stores of their last iterations, float64): one grid-kernel evaluation,
-  the dual LSTD-Q system with the greedy policy reading the next states' kernel rows (the
-  learner's) against the policy evaluating its own, the LU solve, the Bellman residual.
+  the state-kernel matrix and the dual LSTD-Q system from it (``algo.state_gram = "matrix"``),
+  the system streamed with the greedy policy reading the next states' kernel rows and with the
+  policy evaluating its own, the LU solve, the Bellman residual from the matrix and streamed.
 * ``envs``: environment throughput (``scripts/bench_envs.py``).
 * ``e2e``: ``kdpp-train`` wall time per iteration and to success, one seed and 10 seeds.
 * ``seeds`` (not in the default set): 10 seeds in one program against one seed, every seed running

@@ -33,17 +33,12 @@ import bench_envs  # noqa: E402
 import envs.arm as arm  # noqa: E402
 
 
-def _planar_sum(cumulative: jax.Array) -> jax.Array:
-    """``(..., N)`` cumulative angles -> ``(..., 2)`` end effector of N equal links of 1/N m."""
-    n = cumulative.shape[-1]
-    return jnp.stack([jnp.sum(jnp.cos(cumulative), -1), jnp.sum(jnp.sin(cumulative), -1)], -1) / n
-
-
 def triangular_matmul(theta: jax.Array) -> jax.Array:
     """The cumulative sum as a product with an upper-triangular matrix of ones (true float32)."""
     n = theta.shape[-1]
     ones = jnp.triu(jnp.ones((n, n), theta.dtype))
-    return _planar_sum(jnp.matmul(theta, ones, precision=jax.lax.Precision.HIGHEST))
+    cumulative = jnp.matmul(theta, ones, precision=jax.lax.Precision.HIGHEST)
+    return arm.end_effector_of_cumulative(cumulative)
 
 
 def blocked_cumsum(theta: jax.Array) -> jax.Array:
@@ -54,7 +49,7 @@ def blocked_cumsum(theta: jax.Array) -> jax.Array:
         b -= 1
     inner = jnp.cumsum(theta.reshape(*theta.shape[:-1], n // b, b), -1)
     offsets = jnp.cumsum(inner[..., -1], -1) - inner[..., -1]
-    return _planar_sum((inner + offsets[..., None]).reshape(theta.shape))
+    return arm.end_effector_of_cumulative((inner + offsets[..., None]).reshape(theta.shape))
 
 
 def sequential_sum(theta: jax.Array) -> jax.Array:
