@@ -59,13 +59,13 @@ class RunConfig:
     #: any value gives the same G up to rounding (tested); above the dictionary's capacity it
     #: acts as the capacity. KDPP in float64 only (float32 recomputes the normal equations)
     gram_block: int = GRAM_BLOCK
-    #: form ``L^-1`` of the grown dictionary factor once per iteration (recursive halving, nearly
-    #: all matmuls) and make every solve of the kept ``P P^T``'s update, of ``P y`` and of alpha a
-    #: product with it (:func:`kdpp_jax.linalg.lower_inverse`): on a GPU a matmul runs at its
-    #: full rate where a narrow triangular solve did not (docs/performance.md, "The kept P P^T's
-    #: block"). The same result up to rounding (tested). On an H100 the hand-size update took
-    #: 16.1 ms against 23.1 ms (docs/performance.md, 2026-12-21); off by default: slower on the
-    #: CPU and not yet measured end to end. KDPP in float64 only
+    #: keep ``L^-1`` of the dictionary factor in the state, extended by the new points' rows each
+    #: iteration (:func:`kdpp_jax.linalg.extend_lower_inverse`), and make every solve of the kept
+    #: ``P P^T``'s update, of ``P y`` and of alpha a product with it: on a GPU a matmul runs at its
+    #: full rate where a narrow triangular solve did not (docs/performance.md, "The kept inverse").
+    #: The same result up to rounding (tested). On an H200 the hand-size update took 12.8 ms
+    #: against 22.9 ms (2026-12-21); off by default for its memory, one more C x C float64 array
+    #: per seed. KDPP in float64 only
     gram_inverse: bool = False
     #: run the whole learner in float64 (default; see README "Numerics": in float32 the whitened
     #: solve and the ALD test lose the accuracy the DPP recursion needs on CPU)

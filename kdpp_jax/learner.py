@@ -39,8 +39,8 @@ from kdpp_jax.gram import (
     stored_gram,
 )
 from kdpp_jax.kernels import HIGHEST, KernelParams, state_gram
-from kdpp_jax.linalg import (check_cholesky_form, factor_solve, inverse_solve, lower_inverse,
-                             uses_blocked)
+from kdpp_jax.linalg import (check_cholesky_form, extend_lower_inverse, factor_solve, inverse_solve,
+                             lower_inverse, uses_blocked)
 from kdpp_jax.platform import batched_lapack_can_deadlock
 from kdpp_jax.preferences import action_weights, preferences_from_weights
 from kdpp_jax.regression import (
@@ -147,6 +147,9 @@ class LearnerState(NamedTuple):
     rejected_full: jax.Array  # () int32, novel samples refused by a full dictionary, cumulative
     dropped_samples: jax.Array  # () int32, transitions refused by a full sample store, cumulative
     hyper: Hyperparameters
+    #: (C, C) ``L^-1`` of the dictionary's factor, kept with ``run.gram_inverse``
+    #: (:meth:`Learner.factor_inverse`); None otherwise, so a state without it has the leaves it had
+    inv: Any = None
 
 
 def _chunk_targets(d: Dictionary, w, ka, store: SampleStore, i, action_codes, params, gamma, eta,
@@ -318,6 +321,9 @@ class Learner:
             alpha=jnp.zeros((c.dictionary_capacity,), self.dtype),
             samples=empty_store(c.store_capacity_for(self.devices), self.state_dim, self.dtype),
             gram=jnp.zeros((c.dictionary_capacity,) * 2, self.dtype),
+            # the inverse of the empty dictionary's factor, the identity
+            inv=(jnp.eye(c.dictionary_capacity, dtype=self.dtype) if self.gram_inverse
+                 else None),
             iteration=jnp.zeros((), jnp.int32),
             rejected_full=jnp.zeros((), jnp.int32),
             dropped_samples=jnp.zeros((), jnp.int32),
@@ -396,12 +402,23 @@ class Learner:
         eqs, bad, sq = self._sum((eqs, (~finite).astype(sq.dtype), sq))
         return eqs, bad == 0, sq
 
-    def factor_inverse(self, d: Dictionary):
-        """``L^-1`` of ``d``'s factor with ``gram_inverse`` (recursive halving,
-        :func:`kdpp_jax.linalg.lower_inverse`), else None: the solves take the factor."""
+    def kept_inverse(self, d: Dictionary):
+        """``L^-1`` of ``d``'s factor from scratch (recursive halving,
+        :func:`kdpp_jax.linalg.lower_inverse`) with ``gram_inverse``, else None: the state's
+        ``inv`` for a dictionary set from outside (:meth:`init` keeps it for the empty one)."""
         if not self.gram_inverse:
             return None
         return lower_inverse(d.chol, self.precision, self.solve)
+
+    def factor_inverse(self, inv, d0: Dictionary, d1: Dictionary):
+        """``L^-1`` of ``d1``'s factor with ``gram_inverse``, from ``inv``, that of ``d0``'s, of
+        which ``d1`` is the growth: only the new points' rows are computed
+        (:func:`kdpp_jax.linalg.extend_lower_inverse`, ``gram_block`` rows a step); else None:
+        the solves take the factor."""
+        if not self.gram_inverse:
+            return None
+        return extend_lower_inverse(inv, d1.chol, d0.count, d1.count, self.gram_block,
+                                    self.precision, self.solve)
 
     def update_gram(self, gram, d0: Dictionary, d1: Dictionary, store: SampleStore,
                     local: Transitions, stored, params, inv=None):
@@ -433,14 +450,15 @@ class Learner:
         normal equations per sweep from each chunk's ``P`` (:func:`dpp_normal_equations`): there
         the update's cross blocks and ``L^-1 (K_MN y)``, rounded unlike ``P P^T``, put errors into
         the directions that only ``sigma^2`` regularises (measured on a 3-DOF arm: alpha wrong
-        by 100x). Returns ``(alpha, gram, targets_finite, solve_ok, y . y, fit residual, jitter)``.
+        by 100x). Returns ``(alpha, gram, targets_finite, solve_ok, y . y, fit residual, jitter,
+        inv)``, ``inv`` the grown factor's inverse with ``gram_inverse`` (else None).
         """
         c, h = self.config, state.hyper
         params = h.kernel
         slots = c.dictionary_capacity  # the jitter's scale: the whole system's, on any block
         inv = None
         if self.incremental_gram:
-            inv = self.factor_inverse(d)
+            inv = self.factor_inverse(state.inv, state.dictionary, d)
             gram = self.update_gram(state.gram, state.dictionary, d, samples, local, stored, params,
                                     inv)
             factor, info = factor_system(gram, h.sigma, self.factor, self.precision, slots)
@@ -463,13 +481,15 @@ class Learner:
 
         zero = jnp.zeros((), self.dtype)
         init = (state.alpha, state.gram, jnp.array(True), jnp.array(True), zero, zero, zero)
-        return jax.lax.fori_loop(0, c.sweeps, sweep, init)
+        return (*jax.lax.fori_loop(0, c.sweeps, sweep, init), inv)
 
     def regression_on_block(self, state: LearnerState, d: Dictionary, samples: SampleStore,
                             local: Transitions, stored):
         """:meth:`regression` on the smallest leading block of ``self.block_sizes`` dictionary
         slots that holds ``d``'s points (the old dictionary's too: it is a prefix), its alpha and
-        ``P P^T`` padded back to the capacity with zeros (what they are there)."""
+        ``P P^T`` padded back to the capacity with zeros (what they are there), the factor's
+        inverse (``gram_inverse``) with the identity (the leading block of a lower factor's
+        inverse is the inverse of its leading block)."""
         cap = d.capacity
         if self.block_sizes[-1] != cap:
             raise ValueError(f"block_sizes {self.block_sizes} must end at the capacity {cap}")
@@ -478,10 +498,14 @@ class Learner:
             if k == cap:
                 return self.regression(state, d, samples, local, stored)
             old = state._replace(dictionary=leading_slots(state.dictionary, k),
-                                 alpha=state.alpha[:k], gram=state.gram[:k, :k])
-            alpha, gram, *rest = self.regression(old, leading_slots(d, k), samples, local, stored)
+                                 alpha=state.alpha[:k], gram=state.gram[:k, :k],
+                                 inv=None if state.inv is None else state.inv[:k, :k])
+            alpha, gram, *rest, inv = self.regression(old, leading_slots(d, k), samples, local,
+                                                      stored)
+            if inv is not None:
+                inv = jax.scipy.linalg.block_diag(inv, jnp.eye(cap - k, dtype=inv.dtype))
             return (jnp.pad(alpha, (0, cap - k)), jnp.pad(gram, ((0, cap - k), (0, cap - k))),
-                    *rest)
+                    *rest, inv)
 
         return on_leading_block(run_at, d.count, self.block_sizes)
 
@@ -565,7 +589,7 @@ class Learner:
         samples, dropped = self.store_samples(state.samples, local)
 
         # Lines 16-20, on the leading block of dictionary slots that holds its points.
-        alpha, gram, targets_finite, solve_ok, target_sq, fit_residual, solve_jitter = (
+        alpha, gram, targets_finite, solve_ok, target_sq, fit_residual, solve_jitter, inv = (
             self.regression_on_block(state, d, samples, local, dropped == 0))
 
         prefs = self.preferences_fn(d, alpha, params)  # the action weights once, for both uses
@@ -581,6 +605,7 @@ class Learner:
             rejected_full=state.rejected_full + growth.rejected_full,
             dropped_samples=state.dropped_samples + dropped,
             hyper=h,
+            inv=inv,
         )
         # A numerical fault (non-finite samples, targets or solve) keeps the last good state whole:
         # the iteration's samples are not stored, so they cannot poison later iterations.

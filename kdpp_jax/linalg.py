@@ -27,7 +27,10 @@ batched matmul. ``"xla"`` stays the default until a GPU says otherwise.
 
 :func:`lower_inverse` forms ``L^-1`` itself (recursive halving, nearly all matmuls), so that the
 many solves of one float64 update against one factor become products with it
-(:func:`factor_solve` with ``inv``; ``run.gram_inverse``, off by default until a GPU measures it).
+(:func:`factor_solve` with ``inv``; ``run.gram_inverse``), and :func:`extend_lower_inverse` adds
+the rows of points appended to the factor to a kept inverse: what the learner does each iteration
+(on an H200, 0.95 ms against 3.48 ms from scratch at the hand's 4096 slots; off by default for
+the C x C array it keeps per seed).
 """
 
 from __future__ import annotations
@@ -128,6 +131,46 @@ def lower_inverse(chol, precision=HIGHEST, method: str = "xla",
                       precision=precision)
     top = jnp.concatenate([a_inv, jnp.zeros((h, c - h), chol.dtype)], axis=1)
     return jnp.concatenate([top, jnp.concatenate([low, d_inv], axis=1)], axis=0)
+
+
+def extend_lower_inverse(inv, chol, start, count, block: int, precision=HIGHEST,
+                         method: str = "xla") -> jax.Array:
+    """``L^-1`` of a lower factor ``L (C, C)`` whose rows ``start .. count`` are new, from
+    ``inv``, whose leading ``start`` rows are those of the inverse of ``L``'s leading block and
+    whose rows from ``count`` on are the identity's, as ``L``'s are (the dictionary pads its
+    factor so; the rows between are overwritten, those from ``count`` on may be too, with the
+    identity's).
+
+    The leading block of a lower factor's inverse is the inverse of its leading block, so only
+    the new rows are computed: ``block`` at a time (a while loop of ``ceil((count - start) /
+    block)`` steps), rows ``[B, D]`` of ``L`` (``B`` against the rows before, ``D`` lower among
+    themselves) give the rows ``[-D^-1 B A^-1, D^-1]`` of the inverse, ``A^-1`` the rows before:
+    one ``(block, C) x (C, C)`` matmul at ``precision`` and a ``block``-row inverse by a solve
+    against the identity (the form ``method`` names). It is :func:`lower_inverse`'s recursion
+    with the splits where the dictionary grew, about ``2 C^2`` FLOPs per new row instead of
+    ``C^3 / 3`` for the whole inverse; the two agree to rounding (tested)."""
+    c = chol.shape[0]
+    cols = jnp.arange(c)
+    eye = jnp.eye(block, dtype=chol.dtype)
+
+    def body(carry):
+        at, m = carry
+        idx = at + jnp.arange(block, dtype=jnp.int32)
+        valid = idx < count
+        rows = jnp.take(chol, idx, axis=0, mode="fill", fill_value=0.0)  # (block, C)
+        b = jnp.where(valid[:, None] & (cols[None, :] < at), rows, 0.0)
+        dd = jnp.take(rows, idx, axis=1, mode="fill", fill_value=0.0)
+        dd = jnp.where(valid[:, None] & valid[None, :], dd, eye)  # the identity past count
+        d_inv = lower_inverse_by_solve(dd, precision, method)
+        # B is zero from ``at`` on and the rows of m before ``at`` are zero from ``at`` on (lower
+        # triangular), so the product reads only the inverse of the rows before
+        low = -jnp.matmul(d_inv, jnp.matmul(b, m, precision=precision), precision=precision)
+        new = low.at[:, idx].set(d_inv, mode="drop")
+        return at + block, m.at[idx].set(new, mode="drop")
+
+    start = jnp.asarray(start, jnp.int32)
+    _, inv = jax.lax.while_loop(lambda cr: cr[0] < count, body, (start, inv))
+    return inv
 
 
 def lower_inverse_by_solve(chol, precision=HIGHEST, method: str = "xla") -> jax.Array:

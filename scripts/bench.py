@@ -359,8 +359,9 @@ def update_learner(x, dtype, precision="highest", solve="xla", gram_block=None,
     learner = make_learner(env, x["config"], precision_of(precision), dtype=dtype, solve=solve,
                            factor=solve, gram_block=gram_block or GRAM_BLOCK,
                            gram_inverse=gram_inverse)
-    state = learner.init()._replace(dictionary=cast(x["d"]), samples=cast(x["store"]),
-                                    gram=cast(x["gram"]))
+    d = cast(x["d"])
+    state = learner.init()._replace(dictionary=d, samples=cast(x["store"]), gram=cast(x["gram"]),
+                                    inv=learner.kept_inverse(d))
     return dict(learner=learner, state=state, new=cast(x["new"]))
 
 
@@ -412,10 +413,12 @@ def bench_update(quick: bool) -> list[dict]:
     # step for the hand's 346 new points, 3 triangular solves against the factor instead of 7)
     # and float32 with every stored sample in one chunk (one C x C triangular solve per sweep
     # instead of three; docs/performance.md, "The kept P P^T's block"), float64 with the solves
-    # of the update as products with the factor's inverse (run.gram_inverse)
+    # of the update as products with the factor's inverse (run.gram_inverse), alone and with 512
+    # new points a step (of both the P P^T update and the inverse's extension)
     wide = 4 * int(inputs64["chunk"])
     variants = [(jnp.float64, "highest", "xla", None, None, False),
                 (jnp.float64, "highest", "xla", None, None, True),
+                (jnp.float64, "highest", "xla", 512, None, True),
                 (jnp.float64, "highest", "xla", 512, None, False),
                 (jnp.float32, "highest", "xla", None, None, False),
                 (jnp.float32, "highest", "xla", None, wide, False),
@@ -461,10 +464,10 @@ def bench_update(quick: bool) -> list[dict]:
             return learner.normal_equations(d1, alpha, samples, params, h.gamma, h.eta)
 
         if learner.incremental_gram:
-            # with run.gram_inverse, the inverse of the grown factor (None without) is its own
-            # part, and the parts after it take it as an input
+            # with run.gram_inverse, the inverse of the grown factor (None without), extended from
+            # the state's, is its own part, and the parts after it take it as an input
             inverse_jit = jax.jit(learner.factor_inverse)
-            inv1 = inverse_jit(d1)
+            inv1 = inverse_jit(state.inv, state.dictionary, d1)
 
             def gram_update(state, d1, samples, new, inv):
                 return learner.update_gram(state.gram, state.dictionary, d1, samples, new, True,
@@ -485,7 +488,10 @@ def bench_update(quick: bool) -> list[dict]:
             if learner.gram_inverse:
                 from kdpp_jax.linalg import lower_inverse_by_solve
 
-                parts["inverse of the grown factor"] = (inverse_jit, (d1,))
+                parts["inverse of the grown factor"] = (inverse_jit,
+                                                        (state.inv, state.dictionary, d1))
+                parts["(the inverse from scratch instead, recursive halving)"] = (
+                    jax.jit(learner.kept_inverse), (d1,))
                 parts["(the inverse by one solve against the identity instead)"] = (
                     jax.jit(lambda d: lower_inverse_by_solve(d.chol, learner.precision,
                                                              learner.solve)), (d1,))

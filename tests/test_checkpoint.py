@@ -93,6 +93,28 @@ def test_round_trip_is_exact_and_keeps_two(tmp_path, learner_state):
     assert load_latest_checkpoint(tmp_path / "empty", template, cfg.to_dict()) is None
 
 
+def test_kept_inverse_round_trips_and_old_states_are_refused(tmp_path, x64):
+    """With ``run.gram_inverse`` the state keeps the factor's inverse as one more leaf (None, no
+    leaf, without it): it round-trips exactly, and a checkpoint of the other kind is refused with
+    the reason rather than restored into the wrong arrays."""
+    from kdpp_jax.learner import make_learner
+    from kdpp_jax.train import build_env, stack_states
+
+    cfg = load_config(write(tmp_path, TINY6), ["run.gram_inverse=true"])
+    env = build_env(cfg)
+    with_inv = make_learner(env, cfg.kdpp, dtype=np.float64, gram_inverse=True).init()
+    plain = make_learner(env, cfg.kdpp, dtype=np.float64).init()
+    assert plain.inv is None and with_inv.inv.shape == (96, 96)
+    assert len(jax.tree_util.tree_leaves(with_inv)) == len(jax.tree_util.tree_leaves(plain)) + 1
+    state = stack_states([with_inv._replace(inv=with_inv.inv * 2.0)] * 2)
+    save_checkpoint(tmp_path / "inv", state, 1, [None, None], EXTRA, cfg.to_dict())
+    ck = load_latest_checkpoint(tmp_path / "inv", stack_states([with_inv] * 2), cfg.to_dict())
+    assert_same_tree(ck.state, state)
+    with pytest.raises(ConfigError, match="cannot be resumed with this code"):
+        load_latest_checkpoint(tmp_path / "inv", stack_states([plain] * 2), cfg.to_dict(),
+                               force=True)
+
+
 @pytest.mark.parametrize("damage", ["truncate", "flip"])
 def test_damaged_newest_is_skipped(tmp_path, learner_state, capsys, damage):
     cfg, state, template = learner_state

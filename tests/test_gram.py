@@ -123,16 +123,29 @@ def assert_same_up_to_rounding(learner, a, b):
 
 
 @pytest.mark.parametrize("gram_block", [8, GRAM_BLOCK])
-def test_gram_inverse_changes_rounding_only(x64, gram_block):
+def test_gram_inverse_changes_rounding_only(x64, gram_block, monkeypatch):
     """``run.gram_inverse``: the update's solves as products with the grown factor's inverse give
     the recomputed P P^T, and the same dictionary, G and preferences as the solves (several
-    update steps per iteration at 8 new points a step)."""
+    update steps per iteration at 8 new points a step). The learner with the inverse runs its
+    regression on leading blocks of 32, 64, ... slots (the capacity of 160 is below the size from
+    which they are used), so its kept inverse is sliced and padded back as the dictionary grows."""
+    from kdpp_jax import blocks
+
     learner, a, _ = _learner_after_iterations(gram_block)
+    monkeypatch.setattr(blocks, "MIN_BLOCKED_CAPACITY", 64)
     inverse, b, _ = _learner_after_iterations(gram_block, gram_inverse=True)
     assert inverse.gram_inverse and not learner.gram_inverse
     full = inverse.full_gram(b)
     np.testing.assert_allclose(b.gram, full, rtol=0, atol=1e-10 * float(jnp.abs(full).max()))
     assert_same_up_to_rounding(learner, a, b)
+    # the kept inverse, extended each iteration (across a change of the leading block the
+    # regression runs on), is that of the factor from scratch; without the option there is none
+    assert a.inv is None and b.inv.shape == (160, 160)
+    assert int(b.dictionary.count) > inverse.block_sizes[0]
+    ref = np.linalg.inv(np.asarray(b.dictionary.chol))
+    np.testing.assert_allclose(b.inv, ref, rtol=0, atol=1e-10 * float(np.abs(ref).max()))
+    np.testing.assert_array_equal(b.inv[int(b.dictionary.count):],
+                                  np.eye(160)[int(b.dictionary.count):])
 
 
 def test_gram_inverse_is_float64_only():

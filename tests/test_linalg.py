@@ -13,6 +13,7 @@ from kdpp_jax.linalg import (
     blocked_lower_solve,
     blocked_lower_transposed_solve,
     cholesky_in_place,
+    extend_lower_inverse,
     factor_solve,
     lower_inverse,
     lower_inverse_by_solve,
@@ -80,6 +81,41 @@ def test_factor_inverse_solves_match_float64_reference(x64, rng, method, leaf):
             got = factor_solve(jnp.asarray(chol), jnp.asarray(rhs), HIGHEST, method, transpose,
                                inv=inv_)
             np.testing.assert_allclose(got, ref, rtol=1e-11, atol=1e-12)
+
+
+def padded_factor(rng, c, count):
+    """A lower factor of ``count`` rows padded with the identity to ``C``, as the dictionary's."""
+    chol = np.eye(c)
+    chol[:count, :count] = factor(rng, count)
+    return chol
+
+
+@pytest.mark.parametrize("start, block, method", [(0, 8, "xla"), (13, 8, "xla"), (40, 32, "xla"),
+                                                  (13, 128, "xla"), (61, 8, "xla"),
+                                                  (13, 8, "blocked")])
+def test_extended_inverse_matches_float64_reference(x64, rng, start, block, method):
+    """``extend_lower_inverse`` from the inverse of the leading ``start`` rows (the rows after
+    them up to the padding stale: those of another matrix) gives numpy's inverse of the whole factor, 61 rows
+    padded with the identity to 70: new rows in several steps of 8, one short step (32), one
+    step wider than the factor (128), none (start = count); either solve form for the steps'
+    diagonal blocks."""
+    c, count = 70, 61
+    chol = padded_factor(rng, c, count)
+    ref = np.linalg.inv(chol)
+    stale = np.tril(rng.normal(size=(c, c)))
+    stale[:start] = np.linalg.inv(chol[:start, :start]) @ np.eye(start, c) if start else 0.0
+    stale[count:] = np.eye(c)[count:]  # the padding rows, as the learner keeps them
+    f = jax.jit(extend_lower_inverse, static_argnums=(4, 5, 6))
+    got = f(jnp.asarray(stale if start < count else ref), jnp.asarray(chol), start, count,
+            block, HIGHEST, method)
+    np.testing.assert_allclose(got, ref, rtol=1e-11, atol=1e-12)
+    np.testing.assert_array_equal(np.asarray(got)[count:], np.eye(c)[count:])  # the padding
+    assert float(jnp.abs(jnp.triu(got, 1)).max()) == 0.0  # lower triangular, exactly
+    # grown in two pieces, the second from the first's result: the same inverse
+    mid = (start + count) // 2
+    two = f(f(jnp.asarray(stale), jnp.asarray(chol), start, mid, block, HIGHEST, method),
+            jnp.asarray(chol), mid, count, block, HIGHEST, method)
+    np.testing.assert_allclose(two, ref, rtol=1e-11, atol=1e-12)
 
 
 def test_float32_algorithm_selects_the_blocked_form(rng):
