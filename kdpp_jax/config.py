@@ -253,7 +253,8 @@ def _check_range(cfg: Config) -> None:
         raise ConfigError(f"run.gram_inverse applies to KDPP only (algo.name = {a.name!r})")
     if r.gram_inverse and not r.x64:
         raise ConfigError("run.gram_inverse applies to float64 runs only (run.x64 = true): "
-                          "float32 recomputes the normal equations instead of keeping P P^T")
+                          "float32 recomputes the normal equations instead of keeping P P^T "
+                          "(with run.x64 = false set run.gram_inverse = false too)")
     if r.gram_block != GRAM_BLOCK and not r.x64:
         raise ConfigError(f"run.gram_block = {r.gram_block} applies to float64 runs only "
                           "(run.x64 = true): float32 recomputes the normal equations instead of "

@@ -247,6 +247,7 @@ def grow_dictionary(
     inner: str | None = None,
     solve: str = "xla",
     block_sizes: tuple[int, ...] | None = None,
+    inv: jax.Array | None = None,
 ) -> tuple[Dictionary, GrowthInfo]:
     """Algorithm 1 lines 7-15: offers samples to the dictionary in order.
 
@@ -285,6 +286,10 @@ def grow_dictionary(
         that step 1 runs on, the smallest holding the points at the start
         (:func:`kdpp_jax.blocks.on_leading_block`; exact, the slots past the count are padding
         and their rows of ``P0`` zero); None: the whole capacity.
+      inv: ``L0^-1``, the inverse of ``d``'s factor, where the caller keeps it
+        (``run.gram_inverse``, :func:`kdpp_jax.linalg.extend_lower_inverse`): step 1's solve is
+        then a product with it (its leading square is the leading block's inverse), the same up
+        to rounding (tested); None: the solve.
     Returns:
       The grown dictionary and a :class:`GrowthInfo`.
     """
@@ -300,7 +305,9 @@ def grow_dictionary(
 
     def projection_at(k):  # P0 on the first k slots, zero below
         dk = leading_slots(d, k)
-        p = lower_solve(dk.chol, dictionary_kernel(dk, s, a, params, precision).T, precision, solve)
+        kernel = dictionary_kernel(dk, s, a, params, precision).T
+        p = (lower_solve(dk.chol, kernel, precision, solve) if inv is None
+             else jnp.matmul(inv[:k, :k], kernel, precision=precision))
         return jnp.pad(p, ((0, c - k), (0, 0)))
 
     sizes = (c,) if block_sizes is None else tuple(block_sizes)

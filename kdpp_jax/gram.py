@@ -31,7 +31,7 @@ from jax.scipy.linalg import solve_triangular
 
 from kdpp_jax.dictionary import Dictionary
 from kdpp_jax.kernels import HIGHEST, KernelParams, action_gram, state_gram
-from kdpp_jax.linalg import factor_solve
+from kdpp_jax.linalg import factor_rows, factor_solve
 from kdpp_jax.regression import whitened_gram
 from kdpp_jax.samples import SampleStore, filled_chunks, store_chunk
 
@@ -83,21 +83,6 @@ def stored_gram(d: Dictionary, store: SampleStore, action_codes, params: KernelP
     return fold_chunks(store, chunk_size, fn, jnp.zeros((d.capacity, d.capacity), d.chol.dtype))
 
 
-def new_point_rows(d: Dictionary, start, block: int):
-    """Rows ``start .. start + block`` of the factor as ``(idx, valid, B, D)``: ``B (block, C)``
-    against the points before ``start`` (zero elsewhere), ``D (block, block)`` lower among the new
-    points, identity where a row is past ``d.count``."""
-    idx = start + jnp.arange(block, dtype=jnp.int32)
-    valid = idx < d.count
-    rows = jnp.take(d.chol, idx, axis=0, mode="fill", fill_value=0.0)  # (block, C)
-    cols = jnp.arange(d.capacity)
-    b = jnp.where(valid[:, None] & (cols[None, :] < start), rows, 0.0)
-    dd = jnp.take(rows, idx, axis=1, mode="fill", fill_value=0.0)
-    both = valid[:, None] & valid[None, :]
-    dd = jnp.where(both, dd, jnp.eye(block, dtype=rows.dtype))
-    return idx, valid, b, dd
-
-
 def gram_extension_terms(d: Dictionary, start, store: SampleStore, action_codes,
                          params: KernelParams, chunk_size: int, block: int, precision=HIGHEST,
                          solve: str = "xla", inv=None):
@@ -107,7 +92,7 @@ def gram_extension_terms(d: Dictionary, start, store: SampleStore, action_codes,
     over devices. ``inv``: ``L^-1`` of ``d``'s factor, if formed (``run.gram_inverse``): its
     leading ``start`` square is the inverse of the old points' factor, so products with it give
     the same solves (``B`` is zero from ``start`` on, and ``L^-T`` keeps that)."""
-    idx, valid, b, dd = new_point_rows(d, start, block)
+    idx, valid, b, dd = factor_rows(d.chol, d.count, start, block)
     # (block, C) = (L^-T B^T)^T, 0 from start
     vt = factor_solve(d.chol, b.T, precision, solve, transpose=True, inv=inv).T
     ka = masked_action_gram(d, action_codes, params, precision).T  # (C, A)

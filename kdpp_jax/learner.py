@@ -585,6 +585,7 @@ class Learner:
         d, growth = grow_dictionary(
             d, flat.obs, self.action_codes[flat.action], jnp.ones(flat.action.shape, bool),
             params, h.tol, h.jitter, prec, solve=self.solve, block_sizes=self.block_sizes,
+            inv=state.inv,  # the old factor's inverse, kept with gram_inverse (else None)
         )
         samples, dropped = self.store_samples(state.samples, local)
 

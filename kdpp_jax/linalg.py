@@ -133,6 +133,20 @@ def lower_inverse(chol, precision=HIGHEST, method: str = "xla",
     return jnp.concatenate([top, jnp.concatenate([low, d_inv], axis=1)], axis=0)
 
 
+def factor_rows(chol, count, start, block: int):
+    """Rows ``start .. start + block`` of a lower factor ``L (C, C)`` of ``count`` rows (the rest
+    padding) as ``(idx, valid, B, D)``: ``B (block, C)`` against the rows before ``start`` (zero
+    elsewhere), ``D (block, block)`` lower among these rows, the identity where a row is past
+    ``count``; ``valid`` marks the rows before ``count``."""
+    idx = start + jnp.arange(block, dtype=jnp.int32)
+    valid = idx < count
+    rows = jnp.take(chol, idx, axis=0, mode="fill", fill_value=0.0)  # (block, C)
+    b = jnp.where(valid[:, None] & (jnp.arange(chol.shape[0])[None, :] < start), rows, 0.0)
+    dd = jnp.take(rows, idx, axis=1, mode="fill", fill_value=0.0)
+    dd = jnp.where(valid[:, None] & valid[None, :], dd, jnp.eye(block, dtype=rows.dtype))
+    return idx, valid, b, dd
+
+
 def extend_lower_inverse(inv, chol, start, count, block: int, precision=HIGHEST,
                          method: str = "xla") -> jax.Array:
     """``L^-1`` of a lower factor ``L (C, C)`` whose rows ``start .. count`` are new, from
@@ -149,18 +163,10 @@ def extend_lower_inverse(inv, chol, start, count, block: int, precision=HIGHEST,
     against the identity (the form ``method`` names). It is :func:`lower_inverse`'s recursion
     with the splits where the dictionary grew, about ``2 C^2`` FLOPs per new row instead of
     ``C^3 / 3`` for the whole inverse; the two agree to rounding (tested)."""
-    c = chol.shape[0]
-    cols = jnp.arange(c)
-    eye = jnp.eye(block, dtype=chol.dtype)
 
     def body(carry):
         at, m = carry
-        idx = at + jnp.arange(block, dtype=jnp.int32)
-        valid = idx < count
-        rows = jnp.take(chol, idx, axis=0, mode="fill", fill_value=0.0)  # (block, C)
-        b = jnp.where(valid[:, None] & (cols[None, :] < at), rows, 0.0)
-        dd = jnp.take(rows, idx, axis=1, mode="fill", fill_value=0.0)
-        dd = jnp.where(valid[:, None] & valid[None, :], dd, eye)  # the identity past count
+        idx, _, b, dd = factor_rows(chol, count, at, block)
         d_inv = lower_inverse_by_solve(dd, precision, method)
         # B is zero from ``at`` on and the rows of m before ``at`` are zero from ``at`` on (lower
         # triangular), so the product reads only the inverse of the rows before

@@ -438,27 +438,28 @@ def bench_update(quick: bool) -> list[dict]:
         h, params = state.hyper, x["params"]
         codes = learner.action_codes
 
-        def growth(d, new, inner=None):
+        def growth(d, new, inv, inner=None):  # inv: the state's, kept with run.gram_inverse
             return grow_dictionary(d, new.obs, codes[new.action], jnp.ones(new.action.shape, bool),
                                    params, h.tol, h.jitter, precision=learner.precision,
-                                   inner=inner, solve=learner.solve)
+                                   inner=inner, solve=learner.solve, inv=inv)
 
         def update(state, new):
-            d, info = growth(state.dictionary, new)
+            d, info = growth(state.dictionary, new, state.inv)
             samples, dropped = append_samples(state.samples, new)
             out = learner.regression(state, d, samples, new, dropped == 0)
             return out[0], out[1], d.count, info.added
 
         grow_jit = jax.jit(growth)
-        d1, _ = grow_jit(state.dictionary, new)
+        d1, _ = grow_jit(state.dictionary, new, state.inv)
         samples = append_samples(state.samples, new)[0]
-        parts = {"dictionary growth": (grow_jit, (state.dictionary, new))}
+        parts = {"dictionary growth": (grow_jit, (state.dictionary, new, state.inv))}
         if jax.default_backend() == "gpu":  # both in-block forms side by side
             from kdpp_jax.dictionary import pallas_agrees
 
             for inner in ("xla", "pallas") if pallas_agrees(jnp.dtype(dtype).name) else ("xla",):
                 parts[f"  growth, {inner} in-block pass"] = (
-                    jax.jit(functools.partial(growth, inner=inner)), (state.dictionary, new))
+                    jax.jit(functools.partial(growth, inner=inner)),
+                    (state.dictionary, new, state.inv))
 
         def equations(d1, alpha, samples):
             return learner.normal_equations(d1, alpha, samples, params, h.gamma, h.eta)

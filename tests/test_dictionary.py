@@ -73,10 +73,14 @@ def test_growth_in_two_batches_equals_one(x64, rng):
 def test_growth_prefilter_on_the_leading_block_equals_the_whole_capacity(x64, rng):
     """Step 1 of the growth on the smallest leading block holding the points: the same points
     and factor as over the whole capacity, in batches that start empty (count 0), at a block's
-    size exactly and between sizes."""
+    size exactly and between sizes; also with step 1's solve as a product with the factor's
+    inverse, kept across the batches as the learner keeps it (``run.gram_inverse``)."""
+    from kdpp_jax.linalg import extend_lower_inverse
+
     s, a = candidates(rng, 200)
     sizes = (16, 30, 48, 64, 128, 200)  # starts 0, 30 (a size exactly), 56, 74 here
-    whole = blocks = empty_dictionary(200, 3, 2, jnp.float64)
+    whole = blocks = kept = empty_dictionary(200, 3, 2, jnp.float64)
+    inv = jnp.eye(200)
     grow = jax.jit(grow_dictionary, static_argnames=("block_sizes",))
     starts = []
     for part in (slice(0, 30), slice(30, 60), slice(60, 110), slice(110, None)):
@@ -87,6 +91,13 @@ def test_growth_prefilter_on_the_leading_block_equals_the_whole_capacity(x64, rn
         assert int(blocks.count) == int(whole.count)
         np.testing.assert_allclose(blocks.chol, whole.chol, rtol=0, atol=1e-13)
         np.testing.assert_allclose(blocks.states, whole.states, rtol=0, atol=0)
+        grown, _ = grow(kept, s[part], a[part], ok, PARAMS, 1e-3, 1e-8, block_sizes=sizes,
+                        inv=inv)
+        assert int(grown.count) == int(whole.count)
+        np.testing.assert_allclose(grown.chol, whole.chol, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(grown.states, whole.states, rtol=0, atol=0)
+        inv = extend_lower_inverse(inv, grown.chol, kept.count, grown.count, 16)
+        kept = grown
     assert starts[0] == 0 and len({min(k for k in sizes if k >= c) for c in starts}) >= 3, starts
     with pytest.raises(ValueError, match="end at the capacity"):
         grow_dictionary(whole, s[:5], a[:5], jnp.ones(5, bool), PARAMS, 1e-3, block_sizes=(16, 64))

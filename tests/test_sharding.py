@@ -31,10 +31,12 @@ SCRIPT = textwrap.dedent("""
                         max_iterations=3, dictionary_capacity=192, chunk_size=16,
                         state_length_scale=1.0)
     out = {}
-    for k in (1, 4):
-        # one leading block: the whole capacity, as the sharded learner solves it
+    for k, inverse in ((1, False), (4, False), (4, True)):
+        # one leading block: the whole capacity, as the sharded learner solves it; the last
+        # keeps the factor's inverse (run.gram_inverse), replicated on every device
         learner = make_learner(PlanarArm(3), cfg, dtype=jnp.float64,
-                               mesh=None if k == 1 else data_mesh(k), num_block_sizes=1)
+                               mesh=None if k == 1 else data_mesh(k), num_block_sizes=1,
+                               gram_inverse=inverse)
         assert learner.block_sizes == (192,)
         seeds = 2
         keys = jax.random.split(jax.random.PRNGKey(3), seeds)
@@ -59,7 +61,11 @@ SCRIPT = textwrap.dedent("""
         obs = np.asarray(state.samples.obs[0])
         per = obs.shape[0] // k
         used = np.concatenate([obs[b * per: b * per + n // k] for b in range(k)])
-        out[k] = dict(
+        inv_err = None if state.inv is None else max(
+            float(np.abs(state.inv[i] - np.linalg.inv(state.dictionary.chol[i])).max())
+            for i in range(seeds))
+        out[f"{k}{'inv' if inverse else ''}"] = dict(
+            inv_err=inv_err,
             returns=rows,
             alpha=np.asarray(state.alpha).tolist(),
             psi=psi,
@@ -82,13 +88,13 @@ def sharded_vs_single():
                           cwd=ROOT, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = json.loads(proc.stdout.strip().splitlines()[-1])
-    return out["1"], out["4"]
+    return out["1"], out["4"], out["4inv"]
 
 
 def test_sharded_iteration_equals_single_device(sharded_vs_single):
     import numpy as np
 
-    one, four = sharded_vs_single
+    one, four, _ = sharded_vs_single
     assert one["count"] == four["count"] and min(one["count"]) > 10
     assert one["samples"] == four["samples"] == 3 * 80
     np.testing.assert_allclose(one["obs_sorted"], four["obs_sorted"], rtol=0, atol=0)
@@ -106,9 +112,23 @@ def test_sharded_iteration_equals_single_device(sharded_vs_single):
 def test_sharded_store_stays_split(sharded_vs_single):
     """The store comes out of the jitted iteration split over the 4 devices, and the iteration
     was not traced again after the first iteration."""
-    one, four = sharded_vs_single
+    one, four, _ = sharded_vs_single
     assert "'data'" in four["sharding"] and "'data'" not in one["sharding"], four["sharding"]
     assert four["traces"][0] == four["traces"][-1] >= 1 and len(four["traces"]) == 3
+
+
+def test_sharded_iteration_with_the_kept_inverse(sharded_vs_single):
+    """``run.gram_inverse`` on the mesh: the same dictionaries and preferences as the one-device
+    learner without it (products with the inverse instead of solves: rounding only), and the
+    inverse it keeps is the factor's."""
+    import numpy as np
+
+    one, _, inv = sharded_vs_single
+    assert one["inv_err"] is None and inv["inv_err"] < 1e-9
+    assert inv["count"] == one["count"] and inv["samples"] == one["samples"]
+    psi1, psi = np.array(one["psi"]), np.array(inv["psi"])
+    np.testing.assert_allclose(psi, psi1, rtol=0, atol=1e-7 * np.abs(psi1).max())
+    np.testing.assert_allclose(inv["returns"], one["returns"], rtol=1e-5)
 
 
 def test_devices_config_checks(tmp_path):
