@@ -61,11 +61,12 @@ class RunConfig:
     gram_block: int = GRAM_BLOCK
     #: keep ``L^-1`` of the dictionary factor in the state, extended by the new points' rows each
     #: iteration (:func:`kdpp_jax.linalg.extend_lower_inverse`), and make every solve of the kept
-    #: ``P P^T``'s update, of ``P y`` and of alpha a product with it: on a GPU a matmul runs at its
-    #: full rate where a narrow triangular solve did not (docs/performance.md, "The kept inverse").
-    #: The same result up to rounding (tested). On an H200 the hand-size update took 12.8 ms
-    #: against 22.9 ms (2026-12-21); off by default for its memory, one more C x C float64 array
-    #: per seed. KDPP in float64 only
+    #: ``P P^T``'s update, of ``P y``, of alpha and of the growth's projection a product with it:
+    #: on a GPU a matmul runs at its full rate where a narrow triangular solve did not
+    #: (docs/performance.md, "The kept inverse"). The same result up to rounding (tested). On an
+    #: H100 the hand-size update took 11.8 ms against 22.8 ms (2026-12-21); off by default for its
+    #: memory, one more C x C float64 array per seed (``configs/hand.toml`` sets it). KDPP in
+    #: float64 only
     gram_inverse: bool = False
     #: run the whole learner in float64 (default; see README "Numerics": in float32 the whitened
     #: solve and the ALD test lose the accuracy the DPP recursion needs on CPU)
