@@ -26,6 +26,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax.scipy.linalg import block_diag
 
 from kdpp_jax.blocks import dictionary_block_sizes, on_leading_block
 from kdpp_jax.dictionary import Dictionary, empty_dictionary, grow_dictionary, leading_slots
@@ -503,7 +504,7 @@ class Learner:
             alpha, gram, *rest, inv = self.regression(old, leading_slots(d, k), samples, local,
                                                       stored)
             if inv is not None:
-                inv = jax.scipy.linalg.block_diag(inv, jnp.eye(cap - k, dtype=inv.dtype))
+                inv = block_diag(inv, jnp.eye(cap - k, dtype=inv.dtype))
             return (jnp.pad(alpha, (0, cap - k)), jnp.pad(gram, ((0, cap - k), (0, cap - k))),
                     *rest, inv)
 
