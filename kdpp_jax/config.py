@@ -54,8 +54,9 @@ class RunConfig:
     cholesky: str = "xla"
     #: new dictionary points per step of the kept ``P P^T``'s update (float64 KDPP,
     #: :func:`kdpp_jax.gram.extend_gram`): each step costs two triangular solves against the
-    #: C x C factor whatever its width, so a GPU, where such a solve's time barely grows with its
-    #: columns, may want fewer, wider steps (docs/performance.md, "The kept P P^T's block");
+    #: C x C factor whatever its width (with ``gram_inverse``: one pass of products over the
+    #: stored samples), so a GPU, where such a solve's time barely grows with its columns, may
+    #: want fewer, wider steps (docs/performance.md, "The kept P P^T's block");
     #: any value gives the same G up to rounding (tested); above the dictionary's capacity it
     #: acts as the capacity. KDPP in float64 only (float32 recomputes the normal equations)
     gram_block: int = GRAM_BLOCK
@@ -64,9 +65,9 @@ class RunConfig:
     #: ``P P^T``'s update, of ``P y``, of alpha and of the growth's projection a product with it:
     #: on a GPU a matmul runs at its full rate where a narrow triangular solve did not
     #: (docs/performance.md, "The kept inverse"). The same result up to rounding (tested). On an
-    #: H100 the hand-size update took 11.8 ms against 22.8 ms (2026-12-21); off by default for its
-    #: memory, one more C x C float64 array per seed (``configs/hand.toml`` sets it). KDPP in
-    #: float64 only
+    #: H100 the hand-size update took 11.4 ms against 23.6 ms (2026-12-21, with gram_block =
+    #: 512); off by default for its memory, one more C x C float64 array per seed
+    #: (``configs/hand.toml`` sets it). KDPP in float64 only
     gram_inverse: bool = False
     #: run the whole learner in float64 (default; see README "Numerics": in float32 the whitened
     #: solve and the ALD test lose the accuracy the DPP recursion needs on CPU)

@@ -98,6 +98,12 @@ def ald_novelty(d: Dictionary, s, a, params: KernelParams, precision=HIGHEST,
 
 #: candidates per block of :func:`grow_dictionary` (a power of two, for the GPU kernel)
 GROWTH_BLOCK = 32
+#: blocks per step of :func:`grow_dictionary`'s loop on a GPU. The loop's trip count depends on
+#: the survivors, so XLA's GPU runtime copies its condition to the host and waits each step
+#: (about 30 us on an H200, 48 such waits in a hand-size update); four blocks a step cut the
+#: growth's waits to a quarter for at most three blocks of work on offers that are not there
+#: (no point is ever taken from them). On the CPU a step costs no wait, so one block a step.
+GPU_GROWTH_GROUP = 4
 
 
 def block_ald(s, offered, scalars):
@@ -248,6 +254,7 @@ def grow_dictionary(
     solve: str = "xla",
     block_sizes: tuple[int, ...] | None = None,
     inv: jax.Array | None = None,
+    group: int | None = None,
 ) -> tuple[Dictionary, GrowthInfo]:
     """Algorithm 1 lines 7-15: offers samples to the dictionary in order.
 
@@ -290,6 +297,8 @@ def grow_dictionary(
         (``run.gram_inverse``, :func:`kdpp_jax.linalg.extend_lower_inverse`): step 1's solve is
         then a product with it (its leading square is the leading block's inverse), the same up
         to rounding (tested); None: the solve.
+      group: blocks per step of the loop over blocks (static; the same result for any value,
+        tested); None: :data:`GPU_GROWTH_GROUP` on a GPU, 1 elsewhere.
     Returns:
       The grown dictionary and a :class:`GrowthInfo`.
     """
@@ -298,6 +307,10 @@ def grow_dictionary(
         raise ValueError(f"inner must be 'pallas', 'xla' or 'interpret', got {inner!r}")
     if block < 1 or block & (block - 1):
         raise ValueError(f"block must be a power of two, got {block}")
+    if group is None:
+        group = GPU_GROWTH_GROUP if jax.default_backend() == "gpu" else 1
+    if group < 1:
+        raise ValueError(f"group must be >= 1, got {group}")
     s, a, valid = jnp.asarray(s, d.states.dtype), jnp.asarray(a, d.actions.dtype), jnp.asarray(valid)
     dtype = d.chol.dtype
     b, c = s.shape[0], d.capacity
@@ -316,8 +329,9 @@ def grow_dictionary(
     p0 = on_leading_block(projection_at, count0, sizes)  # (C, B), zero rows past count0
     novelty0 = 1.0 - jnp.sum(p0 * p0, axis=0)
     survive = valid & ((novelty0 > tol) | (count0 == 0))
-    # survivors first, in order; padded to whole blocks with candidates that are never offered
-    nb = -(-b // block)
+    # survivors first, in order; padded to whole groups of blocks with candidates that are never
+    # offered
+    nb = -(-b // (block * group)) * group
     bp = nb * block
     perm = jnp.argsort(~survive, stable=True).astype(jnp.int32)
     perm = jnp.concatenate([perm, jnp.full((bp - b,), b, jnp.int32)])  # b: a padding slot
@@ -361,8 +375,12 @@ def grow_dictionary(
 
     init = (jnp.zeros((), jnp.int32), jnp.zeros((bp, bp), dtype), jnp.zeros((bp,), jnp.int32),
             jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
+    def step(carry):  # ``group`` blocks; those past the survivors offer nothing
+        return jax.lax.fori_loop(0, group, lambda _, cr: body(cr), carry) if group > 1 else \
+            body(carry)
+
     _, lam, order, added, rejected_full = jax.lax.while_loop(
-        lambda carry: carry[0] * block < survivors, body, init)
+        lambda carry: carry[0] * block < survivors, step, init)
 
     # Rows count0 + m (m < added) of the grown factor: [P0[:, order[m]]^T | lam[:m+1, order[m]]].
     m = jnp.arange(bp)

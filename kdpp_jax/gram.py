@@ -17,8 +17,11 @@ rows of P are ``D^-1 X`` with ``X = K_RN - B P_old = K_RN - V^T K_MN``, ``V = L^
 
     Z = D^-1 X,        G[R, R] = Z Z^T,        G[old, R] = P_old Z^T = L_old^-1 (K_MN Z^T).
 
-``X`` and ``Z`` are formed directly (not as differences or transforms of Gram blocks). The
-update is exact in exact arithmetic: :func:`stored_gram`, the full recomputation,
+``X`` and ``Z`` are formed directly (not as differences or transforms of Gram blocks). With the
+factor's inverse kept (``run.gram_inverse``), ``Z`` is read off it instead: the new points' rows of
+P are those rows of ``L^-1`` times ``K_MN`` (:func:`gram_extension_terms_by_inverse`), one product
+per chunk with no ``V``, no ``X`` and no solve against ``D``. The update is exact in exact
+arithmetic: :func:`stored_gram`, the full recomputation,
 is its reference (tested). G is saved in checkpoints (it is the size of the factor L, which is
 saved too), so that a resumed run repeats the uninterrupted one exactly.
 """
@@ -85,16 +88,15 @@ def stored_gram(d: Dictionary, store: SampleStore, action_codes, params: KernelP
 
 def gram_extension_terms(d: Dictionary, start, store: SampleStore, action_codes,
                          params: KernelParams, chunk_size: int, block: int, precision=HIGHEST,
-                         solve: str = "xla", inv=None):
+                         solve: str = "xla"):
     """The sums over stored samples that a block of new points needs: ``K_MN Z^T`` (C, block)
     over the points before ``start`` and ``Z Z^T`` (block, block), where ``Z = D^-1 X`` are the
     new points' rows of P (module docstring). Sums over samples, so a sharded store adds them
-    over devices. ``inv``: ``L^-1`` of ``d``'s factor, if formed (``run.gram_inverse``): its
-    leading ``start`` square is the inverse of the old points' factor, so products with it give
-    the same solves (``B`` is zero from ``start`` on, and ``L^-T`` keeps that)."""
+    over devices. With the factor's inverse kept, :func:`gram_extension_terms_by_inverse`
+    computes the same sums with products only."""
     idx, valid, b, dd = factor_rows(d.chol, d.count, start, block)
     # (block, C) = (L^-T B^T)^T, 0 from start
-    vt = factor_solve(d.chol, b.T, precision, solve, transpose=True, inv=inv).T
+    vt = factor_solve(d.chol, b.T, precision, solve, transpose=True).T
     ka = masked_action_gram(d, action_codes, params, precision).T  # (C, A)
     old = jnp.arange(d.capacity) < start
 
@@ -120,13 +122,42 @@ def gram_extension_terms(d: Dictionary, start, store: SampleStore, action_codes,
     return fold_chunks(store, chunk_size, fn, init)
 
 
+def gram_extension_terms_by_inverse(d: Dictionary, start, store: SampleStore, action_codes,
+                                    params: KernelParams, chunk_size: int, block: int, inv,
+                                    precision=HIGHEST):
+    """:func:`gram_extension_terms` from ``inv = L^-1`` of ``d``'s factor: the new points' rows of
+    P are ``Z = inv[R] K_MN``, rows ``R = start .. start + block`` of the inverse (zero past
+    ``d.count``), so each chunk costs one ``(block, C) x (C, n)`` product for ``Z`` and one
+    ``(C, n) x (n, block)`` for ``K_MN Z^T``. Here ``K_MN Z^T`` runs over every point, not only
+    those before ``start`` (:func:`gram_with_new_points` reads only its rows before ``start``,
+    through the inverse's leading rows, which are zero from ``start`` on), so nothing is masked per
+    chunk."""
+    idx = start + jnp.arange(block, dtype=jnp.int32)
+    valid = idx < d.count
+    rows = jnp.where(valid[:, None], jnp.take(inv, idx, axis=0, mode="fill", fill_value=0.0), 0.0)
+    ka = masked_action_gram(d, action_codes, params, precision).T  # (C, A)
+
+    def fn(carry, i):
+        y, zz = carry
+        obs, act, _, _, ok = store_chunk(store, i, chunk_size)
+        kmn = sample_kernel_columns(d, ka, obs, act, ok, params, precision)  # (C, n)
+        z = jnp.matmul(rows, kmn, precision=precision)  # (block, n) = Z
+        return (y + jnp.matmul(kmn, z.T, precision=precision),
+                zz + jnp.matmul(z, z.T, precision=precision))
+
+    dtype = d.chol.dtype
+    init = (jnp.zeros((d.capacity, block), dtype), jnp.zeros((block, block), dtype))
+    return fold_chunks(store, chunk_size, fn, init)
+
+
 def gram_with_new_points(gram, d: Dictionary, start, kz, zz, block: int, precision=HIGHEST,
                          solve: str = "xla", inv=None):
     """G with the rows and columns of the points ``start .. start + block`` filled in, from the
     sums of :func:`gram_extension_terms` (rows of points past ``d.count`` stay zero)."""
     idx = start + jnp.arange(block, dtype=jnp.int32)
     old = jnp.arange(d.capacity) < start
-    # P_old Z^T: kz is zero from start on, and the rows from start on are masked
+    # P_old Z^T: the rows from start on are masked; kz is zero from start on, or (with ``inv``)
+    # the inverse's rows before start are zero from start on
     cross = jnp.where(old[:, None], factor_solve(d.chol, kz, precision, solve, inv=inv), 0.0)
     rows = cross.T.at[:, idx].set(0.5 * (zz + zz.T), mode="drop")  # (block, C)
     gram = gram.at[idx].set(rows, mode="drop")
@@ -143,8 +174,13 @@ def extend_gram(gram, d: Dictionary, start, store: SampleStore, action_codes,
 
     def body(carry):
         at, g = carry
-        y, xx = sum_fn(gram_extension_terms(d, at, store, action_codes, params, chunk_size, block,
-                                            precision, solve, inv))
+        if inv is None:
+            terms = gram_extension_terms(d, at, store, action_codes, params, chunk_size, block,
+                                         precision, solve)
+        else:
+            terms = gram_extension_terms_by_inverse(d, at, store, action_codes, params,
+                                                    chunk_size, block, inv, precision)
+        y, xx = sum_fn(terms)
         return at + block, gram_with_new_points(g, d, at, y, xx, block, precision, solve, inv)
 
     start = jnp.asarray(start, jnp.int32)

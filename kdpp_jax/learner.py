@@ -26,7 +26,6 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-from jax.scipy.linalg import block_diag
 
 from kdpp_jax.blocks import dictionary_block_sizes, on_leading_block
 from kdpp_jax.dictionary import Dictionary, empty_dictionary, grow_dictionary, leading_slots
@@ -487,10 +486,11 @@ class Learner:
     def regression_on_block(self, state: LearnerState, d: Dictionary, samples: SampleStore,
                             local: Transitions, stored):
         """:meth:`regression` on the smallest leading block of ``self.block_sizes`` dictionary
-        slots that holds ``d``'s points (the old dictionary's too: it is a prefix), its alpha and
-        ``P P^T`` padded back to the capacity with zeros (what they are there), the factor's
-        inverse (``gram_inverse``) with the identity (the leading block of a lower factor's
-        inverse is the inverse of its leading block)."""
+        slots that holds ``d``'s points (the old dictionary's too: it is a prefix), its alpha
+        padded back to the capacity with zeros, its ``P P^T`` and the factor's inverse
+        (``gram_inverse``) written into the leading block of the state's (zero past the block,
+        and the identity: the leading block of a lower factor's inverse is the inverse of its
+        leading block)."""
         cap = d.capacity
         if self.block_sizes[-1] != cap:
             raise ValueError(f"block_sizes {self.block_sizes} must end at the capacity {cap}")
@@ -503,10 +503,12 @@ class Learner:
                                  inv=None if state.inv is None else state.inv[:k, :k])
             alpha, gram, *rest, inv = self.regression(old, leading_slots(d, k), samples, local,
                                                       stored)
+            # written into the state's own arrays, whose slots past k are what the padding is
+            # (zero in P P^T, the identity's rows in the inverse): in place where the state is
+            # donated, as the training loop does, instead of a new C x C array each
             if inv is not None:
-                inv = block_diag(inv, jnp.eye(cap - k, dtype=inv.dtype))
-            return (jnp.pad(alpha, (0, cap - k)), jnp.pad(gram, ((0, cap - k), (0, cap - k))),
-                    *rest, inv)
+                inv = state.inv.at[:k, :k].set(inv)
+            return (jnp.pad(alpha, (0, cap - k)), state.gram.at[:k, :k].set(gram), *rest, inv)
 
         return on_leading_block(run_at, d.count, self.block_sizes)
 

@@ -302,5 +302,7 @@ def cholesky(matrix, precision=HIGHEST, method: str = "xla") -> jax.Array:
     if method == "in_place":
         return cholesky_in_place(matrix)
     if check_cholesky_form(method) == "xla":
-        return jnp.linalg.cholesky(matrix)
+        # the lower triangle as it is: the learners' systems are symmetric up to rounding, and
+        # symmetrising first is one more C x C pass (0.13 ms of a 4096-slot update on an H200)
+        return jax.lax.linalg.cholesky(matrix, symmetrize_input=False)
     return blocked_cholesky(matrix, precision)

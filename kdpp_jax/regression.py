@@ -71,6 +71,14 @@ def add_normal_equations(a: NormalEquations, b: NormalEquations) -> NormalEquati
     return NormalEquations(a.gram + b.gram, a.rhs + b.rhs)
 
 
+def factor_finite(chol) -> jax.Array:
+    """Whether a Cholesky factor is finite, from its diagonal alone (C reads, not C^2): a failed
+    factorisation is all NaN (XLA's, LAPACK's and cuSOLVER's) or NaN from the failing diagonal
+    block on (the blocked forms of :mod:`kdpp_jax.linalg`), and a non-finite entry of row i
+    makes ``L_ii = sqrt(A_ii - sum_k L_ik^2)`` non-finite too."""
+    return jnp.all(jnp.isfinite(jnp.diagonal(chol)))
+
+
 def cholesky_with_jitter(matrix, max_tries: int = 8, method: str = "xla", precision=HIGHEST,
                          scale=None, rebuild: Callable[[], jax.Array] | None = None):
     """Cholesky factor of an SPD matrix, adding diagonal jitter (1e-7, 1e-6, ... x ``scale``, by
@@ -89,7 +97,7 @@ def cholesky_with_jitter(matrix, max_tries: int = 8, method: str = "xla", precis
     again = (lambda: matrix) if rebuild is None else rebuild
 
     chol0 = cholesky(matrix, precision, method)
-    ok0 = jnp.all(jnp.isfinite(chol0))
+    ok0 = factor_finite(chol0)
     if max_tries == 0:  # no retry loop, nor the buffers XLA gives it
         return chol0, SolveInfo(jnp.zeros((), matrix.dtype), ok0)
 
@@ -101,7 +109,7 @@ def cholesky_with_jitter(matrix, max_tries: int = 8, method: str = "xla", precis
         tries, _, _, _ = carry
         jitter = scale * 10.0 ** (tries.astype(matrix.dtype) - 7.0)
         chol = cholesky(again().at[diag, diag].add(jitter), precision, method)
-        return tries + 1, jitter, chol, jnp.all(jnp.isfinite(chol))
+        return tries + 1, jitter, chol, factor_finite(chol)
 
     _, jitter, chol, ok = jax.lax.while_loop(
         cond, body, (jnp.zeros((), jnp.int32), jnp.zeros((), matrix.dtype), chol0, ok0))

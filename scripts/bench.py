@@ -121,6 +121,23 @@ def timeit(f, *args, repeats: int = 5, budget_s: float = 20.0):
     return float(np.median(times)), first
 
 
+def timeit_queued(f, *args, latency_s: float, budget_s: float = 10.0, most: int = 20) -> float:
+    """Seconds per call of ``f(*args)`` with calls dispatched back to back and one wait at the
+    end: the device's time per call once the host's dispatch and wait overlap it, as inside a
+    larger program (``timeit``'s figure is the latency of one call from the host, dispatch and
+    wait included). ``latency_s``: that figure, to fit the calls in ``budget_s``."""
+    import jax
+
+    calls = int(max(3, min(most, budget_s / max(latency_s, 1e-6))))
+    jax.block_until_ready(f(*args))
+    t0 = time.perf_counter()
+    out = None
+    for _ in range(calls):
+        out = f(*args)
+    jax.block_until_ready(out)
+    return (time.perf_counter() - t0) / calls
+
+
 def rel_err(x, ref) -> float:
     x, ref = np.asarray(x, np.float64), np.asarray(ref, np.float64)
     return float(np.linalg.norm(x - ref) / max(np.linalg.norm(ref), 1e-300))
@@ -254,6 +271,7 @@ def bench_preferences(sizes, ceilings, quick: bool) -> list[dict]:
                 f = jax.jit(f)
                 flops, exps = 2.0 * n * a * m * (ds + da) + 2.0 * n * a * m, float(n) * a * m
             t, first = timeit(f, *args, repeats=3 if quick else 5, budget_s=30.0)
+            tq = timeit_queued(f, *args, latency_s=t, budget_s=5.0 if quick else 15.0)
             rate = ceilings[f"matmul_{dtype}_{prec}"]
             floor = floor_seconds(flops, exps, nbytes * (2 if dtype == "float64" else 1), rate,
                                   ceilings)
@@ -261,11 +279,12 @@ def bench_preferences(sizes, ceilings, quick: bool) -> list[dict]:
                 if dtype == "float32" else 0.0
             rows.append(dict(bench="prefs", size=name, n=n, actions=a, m=m, form=form,
                              dtype=dtype, precision=prec, seconds=t, first_call_s=first,
-                             floor_s=floor, fraction_of_floor=floor / t, flops=flops,
+                             seconds_queued=tq, floor_s=floor, fraction_of_floor=floor / t,
+                             fraction_of_floor_queued=floor / tq, flops=flops,
                              rel_err_vs_float64=err))
-            print(f"  prefs {name:11s} {form:8s} {dtype} {prec:7s} {t * 1e3:10.2f} ms  floor "
-                  f"{floor * 1e3:9.2f} ms  ({floor / t:5.1%})  err {err:.1e}",
-                  file=sys.stderr, flush=True)
+            print(f"  prefs {name:11s} {form:8s} {dtype} {prec:7s} {t * 1e3:10.2f} ms  queued "
+                  f"{tq * 1e3:10.2f} ms  floor {floor * 1e3:9.2f} ms  ({floor / t:5.1%}, queued "
+                  f"{floor / tq:5.1%})  err {err:.1e}", file=sys.stderr, flush=True)
     return rows
 
 
@@ -286,10 +305,11 @@ def hand_like_data(n, ds, num_actions, da, seed):
     return s, act, rew, nxt
 
 
-def build_update_inputs(dtype, quick: bool):
+def build_update_inputs(dtype, quick: bool, capacity: int | None = None):
     """A hand-sized learner state just before an update: an ALD dictionary of about M points
     grown from trajectory-like states, N - B stored samples with ``P P^T`` over them, and B new
-    samples (the iteration's rollouts) that are both offered to the dictionary and stored."""
+    samples (the iteration's rollouts) that are both offered to the dictionary and stored.
+    ``capacity``: the dictionary's slots (default 4096; ``configs/hand.toml`` has 6144)."""
     import jax
     import jax.numpy as jnp
 
@@ -302,7 +322,8 @@ def build_update_inputs(dtype, quick: bool):
 
     n, m_target, b, ds, a, da = (600, 360, 100, 24, 625, 12) if quick else (
         5000, 3600, 500, 24, 625, 12)
-    capacity, chunk = (512, 256) if quick else (4096, 2048)
+    default_capacity, chunk = (512, 256) if quick else (4096, 2048)
+    capacity = capacity or default_capacity
     params = KernelParams(1.0, 4.0)
     rng = np.random.default_rng(0)
     codes = jnp.asarray(rng.integers(-1, 2, size=(a, da)), dtype)
@@ -416,37 +437,49 @@ def bench_update(quick: bool) -> list[dict]:
     # of the update as products with the factor's inverse (run.gram_inverse), alone and with 512
     # new points a step (of both the P P^T update and the inverse's extension)
     wide = 4 * int(inputs64["chunk"])
-    variants = [(jnp.float64, "highest", "xla", None, None, False),
-                (jnp.float64, "highest", "xla", None, None, True),
-                (jnp.float64, "highest", "xla", 512, None, True),
-                (jnp.float64, "highest", "xla", 512, None, False),
-                (jnp.float32, "highest", "xla", None, None, False),
-                (jnp.float32, "highest", "xla", None, wide, False),
-                (jnp.float64, "highest", "blocked", None, None, False),
-                (jnp.float32, "highest", "blocked", None, None, False)] + [
-        (jnp.float32, p, "blocked", None, None, False) for p in bench_precisions()
+    # ``configs/hand.toml``'s learner: its 6144 slots, of which the regression takes the leading
+    # block that holds the points (3840 of them for about 3750 points: 8 sizes, 768 apart)
+    hand_capacity = 1024 if quick else 6144
+    variants = [(jnp.float64, "highest", "xla", None, None, False, None),
+                (jnp.float64, "highest", "xla", None, None, True, None),
+                (jnp.float64, "highest", "xla", 512, None, True, None),
+                (jnp.float64, "highest", "xla", 512, None, True, hand_capacity),
+                (jnp.float64, "highest", "xla", 512, None, False, None),
+                (jnp.float32, "highest", "xla", None, None, False, None),
+                (jnp.float32, "highest", "xla", None, wide, False, None),
+                (jnp.float64, "highest", "blocked", None, None, False, None),
+                (jnp.float32, "highest", "blocked", None, None, False, None)] + [
+        (jnp.float32, p, "blocked", None, None, False, None) for p in bench_precisions()
         if p in FLOAT32_ALGORITHMS]
-    for dtype, prec, tri, gram_block, chunk, inverse in variants:
+    for dtype, prec, tri, gram_block, chunk, inverse, capacity in variants:
         name = jnp.dtype(dtype).name + ("" if prec == "highest" else f" {prec}") + (
             " blocked" if tri == "blocked" and prec == "highest" else "") + (
             f" gram {gram_block}" if gram_block else "") + (f" chunk {chunk}" if chunk else "") + (
-            " inverse" if inverse else "")
-        base = inputs64 if chunk is None else with_chunk_size(inputs64, chunk)
+            " inverse" if inverse else "") + (f" capacity {capacity}" if capacity else "")
+        base = inputs64 if capacity is None else build_update_inputs(jnp.float64, quick,
+                                                                     capacity)
+        base = base if chunk is None else with_chunk_size(base, chunk)
         x = dict(base, **update_learner(base, dtype, prec, tri, gram_block, inverse))
         learner, new = x["learner"], x["new"]
-        state = x["state"]._replace(alpha=alpha64.astype(dtype))
+        slots = learner.config.dictionary_capacity
+        state = x["state"]._replace(alpha=jnp.pad(alpha64, (0, slots - alpha64.shape[0])).astype(
+            dtype))
         h, params = state.hyper, x["params"]
         codes = learner.action_codes
 
-        def growth(d, new, inv, inner=None):  # inv: the state's, kept with run.gram_inverse
+        def growth(d, new, inv, inner=None, group=None):  # inv: kept with run.gram_inverse
             return grow_dictionary(d, new.obs, codes[new.action], jnp.ones(new.action.shape, bool),
                                    params, h.tol, h.jitter, precision=learner.precision,
-                                   inner=inner, solve=learner.solve, inv=inv)
+                                   inner=inner, solve=learner.solve, inv=inv, group=group,
+                                   block_sizes=learner.block_sizes)
 
-        def update(state, new):
-            d, info = growth(state.dictionary, new, state.inv)
+        def update(state, new):  # as Learner.iteration does it, lines 7-20
+            d, info = grow_dictionary(
+                state.dictionary, new.obs, codes[new.action], jnp.ones(new.action.shape, bool),
+                params, h.tol, h.jitter, precision=learner.precision, solve=learner.solve,
+                block_sizes=learner.block_sizes, inv=state.inv)
             samples, dropped = append_samples(state.samples, new)
-            out = learner.regression(state, d, samples, new, dropped == 0)
+            out = learner.regression_on_block(state, d, samples, new, dropped == 0)
             return out[0], out[1], d.count, info.added
 
         grow_jit = jax.jit(growth)
@@ -460,6 +493,9 @@ def bench_update(quick: bool) -> list[dict]:
                 parts[f"  growth, {inner} in-block pass"] = (
                     jax.jit(functools.partial(growth, inner=inner)),
                     (state.dictionary, new, state.inv))
+            # the loop's host waits: one block per step instead of GPU_GROWTH_GROUP
+            parts["  growth, one block per loop step"] = (
+                jax.jit(functools.partial(growth, group=1)), (state.dictionary, new, state.inv))
 
         def equations(d1, alpha, samples):
             return learner.normal_equations(d1, alpha, samples, params, h.gamma, h.eta)
@@ -510,16 +546,19 @@ def bench_update(quick: bool) -> list[dict]:
             parts["factor + solve"] = (jax.jit(lambda c, e: solve_dual_weights(
                 c, e, sigma, learner.precision, learner.solve, learner.factor)), (d1.chol, eqs1))
         update_jit = jax.jit(update)
+        if capacity:  # the parts above run on every slot; the learner's update on the block
+            parts = {}
         parts["whole update"] = (update_jit, (state, new))
         for part, (f, args) in parts.items():
             t, first = timeit(f, *args, repeats=10, budget_s=20.0)
+            tq = timeit_queued(f, *args, latency_s=t, budget_s=5.0)
             rows.append(dict(bench="update", dtype=jnp.dtype(dtype).name, precision=prec,
                              solve=tri, gram_block=learner.gram_block,
                              gram_inverse=learner.gram_inverse,
                              chunk_size=learner.config.chunk_size, part=part, seconds=t,
-                             first_call_s=first, **x["sizes"]))
-            print(f"  update {name:16s} {part:40s} {t * 1e3:9.2f} ms", file=sys.stderr,
-                  flush=True)
+                             seconds_queued=tq, first_call_s=first, **x["sizes"]))
+            print(f"  update {name:16s} {part:40s} {t * 1e3:9.2f} ms  queued {tq * 1e3:9.2f} ms",
+                  file=sys.stderr, flush=True)
         new_alpha, gram, count, added = update_jit(state, new)
         results[name] = dict(alpha=np.asarray(new_alpha, np.float64), count=int(count),
                              added=int(added), gram=np.asarray(gram, np.float64),
@@ -551,8 +590,8 @@ def bench_update(quick: bool) -> list[dict]:
         if " " in name:
             key = name.replace(" ", "_")
             errs[f"dictionary_added_{key}"] = r["added"]
-            errs[f"fitted_values_{key}_vs_float64"] = (
-                rel_err(knm @ np.where(mask, r["alpha"], 0), fit64)
+            errs[f"fitted_values_{key}_vs_float64"] = (  # alpha is zero past the 4096 slots
+                rel_err(knm @ np.where(mask, r["alpha"][:mask.shape[0]], 0), fit64)
                 if r["count"] == r64["count"] else None)
     # the float64 update's alpha against an independent float64 reference: the same
     # subset-of-regressors problem, min |K_NM alpha - y|^2 + sigma^2 alpha^T K_MM alpha, solved
@@ -1159,13 +1198,14 @@ def print_tables(device, ceilings, rows):
             f"{k} {v:.3g}" for k, v in ceilings.items()))
     prefs = [r for r in rows if r["bench"] == "prefs"]
     if prefs:
-        print("\n| size | N | A | M | form | dtype | precision | time (ms) | floor (ms) | of floor |"
-              " rel. err vs f64 |")
-        print("|" + "---|" * 11)
+        print("\n| size | N | A | M | form | dtype | precision | time (ms) | queued (ms) | "
+              "floor (ms) | of floor | queued, of floor | rel. err vs f64 |")
+        print("|" + "---|" * 13)
         for r in prefs:
             print(f"| {r['size']} | {r['n']} | {r['actions']} | {r['m']} | {r['form']} | "
                   f"{r['dtype']} | {r['precision']} | {r['seconds'] * 1e3:.2f} | "
-                  f"{r['floor_s'] * 1e3:.2f} | {r['fraction_of_floor']:.0%} | "
+                  f"{r['seconds_queued'] * 1e3:.2f} | {r['floor_s'] * 1e3:.2f} | "
+                  f"{r['fraction_of_floor']:.0%} | {r['fraction_of_floor_queued']:.0%} | "
                   f"{r['rel_err_vs_float64']:.1e} |")
     dpp = [r for r in rows if r["bench"] == "dpp"]
     if dpp:
@@ -1209,19 +1249,25 @@ def print_tables(device, ceilings, rows):
 
         def column(r):
             return (r["dtype"], r["precision"], r["solve"], r["gram_block"], r["chunk_size"],
-                    r["gram_inverse"])
+                    r["gram_inverse"], r["capacity"])
 
         cols = list(dict.fromkeys(column(r) for r in upd))
         print("\n| part | " + " | ".join(
             d + ("" if p == "highest" else f" {p}") + (" blocked" if v == "blocked" else "")
             + ("" if g == GRAM_BLOCK else f" gram {g}")
             + ("" if c == s["chunk_size"] else f" chunk {c}") + (" inverse" if i else "")
-            + " (ms)" for d, p, v, g, c, i in cols) + " |")
+            + ("" if k == s["capacity"] else f" capacity {k}")
+            + " (ms)" for d, p, v, g, c, i, k in cols) + " |")
         print("|---" * (len(cols) + 1) + "|")
         for part in dict.fromkeys(r["part"] for r in upd):
             t = {column(r): r["seconds"] for r in upd if r["part"] == part}
             print(f"| {part} | " + " | ".join(f"{t.get(c, math.nan) * 1e3:.2f}" for c in cols)
                   + " |")
+        # the device's time per update with calls queued (no dispatch and wait between them)
+        t = {column(r): r.get("seconds_queued", math.nan) for r in upd
+             if r["part"] == "whole update"}
+        print("| whole update, calls queued | " + " | ".join(
+            f"{t.get(c, math.nan) * 1e3:.2f}" for c in cols) + " |")
     for r in rows:
         if r["bench"] == "update_errors":
             print("\nfloat32 vs float64: " + ", ".join(f"{k} {v}" for k, v in r.items()

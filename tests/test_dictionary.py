@@ -39,14 +39,17 @@ def candidates(rng, n=150):
     return s, a
 
 
-@pytest.mark.parametrize("block, inner", [(32, "xla"), (4, "xla"), (8, "interpret")])
-def test_growth_matches_sequential_reference(x64, rng, maybe_jit, block, inner):
-    """Exact in-order ALD whatever the block size; ``interpret`` runs the GPU kernel's code."""
+@pytest.mark.parametrize("block, inner, group", [(32, "xla", 1), (4, "xla", 1), (8, "interpret", 1),
+                                                 (4, "xla", 4), (8, "xla", 3), (32, "xla", 4)])
+def test_growth_matches_sequential_reference(x64, rng, maybe_jit, block, inner, group):
+    """Exact in-order ALD whatever the block size and the blocks per loop step (``group``: the
+    steps past the survivors run on offers that are not there); ``interpret`` runs the GPU
+    kernel's code."""
     s, a = candidates(rng)
     want, _ = np_grow(s, a, 1e-3, 1e-8, 1000)
     assert 20 < len(want) < len(s)  # a non-trivial selection
     d = empty_dictionary(200, 3, 2, jnp.float64)
-    grow = maybe_jit(functools.partial(grow_dictionary, block=block, inner=inner))
+    grow = maybe_jit(functools.partial(grow_dictionary, block=block, inner=inner, group=group))
     d, info = grow(d, s, a, jnp.ones(len(s), bool), PARAMS, 1e-3, 1e-8)
     assert int(d.count) == len(want) == int(info.added)
     np.testing.assert_allclose(d.states[: len(want)], s[want])
@@ -134,11 +137,13 @@ def test_capacity_does_not_change_result(x64, rng):
     np.testing.assert_allclose(small.states[:m], big.states[:m])
 
 
-def test_full_buffer_stops_adding_and_counts(x64, rng):
+@pytest.mark.parametrize("group", [1, 4])
+def test_full_buffer_stops_adding_and_counts(x64, rng, group):
     s, a = candidates(rng)
     want, want_rejected = np_grow(s, a, 1e-3, 1e-8, capacity=10)
-    d, info = jit_grow(empty_dictionary(10, 3, 2, jnp.float64), s, a,
-                       jnp.ones(len(s), bool), PARAMS, 1e-3, 1e-8)
+    grow = jax.jit(functools.partial(grow_dictionary, block=8, group=group))
+    d, info = grow(empty_dictionary(10, 3, 2, jnp.float64), s, a, jnp.ones(len(s), bool), PARAMS,
+                   1e-3, 1e-8)
     assert int(d.count) == 10 and int(info.rejected_full) == want_rejected > 0
     np.testing.assert_allclose(d.states, s[want])
     kmm = np_product_gram(s[want], a[want], s[want], a[want], 1.5, 3.0) + 1e-8 * np.eye(10)
@@ -174,6 +179,8 @@ def test_growth_rejects_bad_block_and_inner(x64, rng):
         grow_dictionary(d, s, a, jnp.ones(10, bool), PARAMS, 1e-3, block=6)
     with pytest.raises(ValueError, match="inner"):
         grow_dictionary(d, s, a, jnp.ones(10, bool), PARAMS, 1e-3, inner="cuda")
+    with pytest.raises(ValueError, match="group"):
+        grow_dictionary(d, s, a, jnp.ones(10, bool), PARAMS, 1e-3, group=0)
 
 
 def test_growth_block_kernel_matches_xla(x64, rng):
