@@ -97,7 +97,14 @@ def _next_pow2(x: int, least: int) -> int:
     return max(least, 1 << (int(x) - 1).bit_length())
 
 
-def _fused_kernel(xs_ref, sn_ref, xd_ref, dn_ref, wt_ref, o_ref, *, block_m: int, steps: int):
+#: the matmul forms of :func:`preferences_fused`: true float32 (``IEEE`` in Triton: no tensor
+#: cores, and on an H100 slower than the XLA form, docs/performance.md) or Triton's ``TF32x3``
+#: (three TF32 tensor-core products of split operands, about float32's accuracy; float32 only)
+FUSED_PRECISIONS = {"highest": HIGHEST, "tf32x3": jax.lax.DotAlgorithmPreset.TF32_TF32_F32_X3}
+
+
+def _fused_kernel(xs_ref, sn_ref, xd_ref, dn_ref, wt_ref, o_ref, *, block_m: int, steps: int,
+                  precision=HIGHEST):
     from jax.experimental import pallas as pl
 
     xs, sn = xs_ref[...], sn_ref[...]
@@ -105,18 +112,20 @@ def _fused_kernel(xs_ref, sn_ref, xd_ref, dn_ref, wt_ref, o_ref, *, block_m: int
     def step(k, acc):
         rows = pl.ds(k * block_m, block_m)
         xd, dn, wt = xd_ref[rows, :], dn_ref[rows], wt_ref[rows, :]
-        cross = jax.lax.dot_general(xs, xd, (((1,), (1,)), ((), ())), precision=HIGHEST)
+        cross = jax.lax.dot_general(xs, xd, (((1,), (1,)), ((), ())), precision=precision)
         ks = jnp.exp(-0.5 * jnp.maximum(sn[:, None] + dn[None, :] - 2.0 * cross, 0.0))
-        return acc + jnp.dot(ks, wt, precision=HIGHEST)
+        return acc + jnp.dot(ks, wt, precision=precision)
 
     acc = jnp.zeros(o_ref.shape, xs.dtype)
     o_ref[...] = jax.lax.fori_loop(0, steps, step, acc)
 
 
 def preferences_fused(states, d: Dictionary, w: ActionWeights, params, blocks=None,
-                      interpret: bool | None = None):
-    """:func:`preferences_from_weights` as one Pallas kernel (true float32 or float64 matmuls,
-    ``HIGHEST``), ``(N, ds) -> (N, |A|)``.
+                      interpret: bool | None = None, precision: str = "highest"):
+    """:func:`preferences_from_weights` as one Pallas kernel, ``(N, ds) -> (N, |A|)``: its
+    matmuls true float32 or float64 (``precision = "highest"``) or, in float32, Triton's
+    ``TF32x3`` (``"tf32x3"``, :data:`FUSED_PRECISIONS`; interpreted, off a GPU, it runs as
+    ``"highest"``: the CPU has no such matmul).
 
     States, dictionary rows and actions are padded to whole blocks (the state dimension to a power
     of two, at least 16, as the GPU's matmul tiles need); padded dictionary rows carry zero weight
@@ -127,8 +136,14 @@ def preferences_fused(states, d: Dictionary, w: ActionWeights, params, blocks=No
     """
     from jax.experimental import pallas as pl
 
+    if precision not in FUSED_PRECISIONS:
+        raise ValueError(f"precision must be one of {tuple(FUSED_PRECISIONS)}, got {precision!r}")
+    if precision != "highest" and jnp.dtype(states.dtype) != jnp.float32:
+        raise ValueError(f"precision {precision!r} is a float32 form; "
+                         f"{jnp.dtype(states.dtype).name} uses 'highest'")
     if interpret is None:
         interpret = jax.default_backend() != "gpu"
+    dot_precision = HIGHEST if interpret else FUSED_PRECISIONS[precision]
     n, ds = states.shape
     c, a = w.weights.shape[1], w.weights.shape[0]
     bn, bm, ba = fused_blocks(a) if blocks is None else blocks
@@ -140,7 +155,8 @@ def preferences_fused(states, d: Dictionary, w: ActionWeights, params, blocks=No
     wt = jnp.pad(w.weights.T, ((0, cpad), (0, apad)))  # padded rows: zero weight
     sn, dn = jnp.sum(xs * xs, axis=1), jnp.sum(xd * xd, axis=1)
     n_all, c_all, a_all = n + npad, c + cpad, a + apad
-    kernel = functools.partial(_fused_kernel, block_m=bm, steps=c_all // bm)
+    kernel = functools.partial(_fused_kernel, block_m=bm, steps=c_all // bm,
+                               precision=dot_precision)
     out = pl.pallas_call(
         kernel,
         grid=(n_all // bn, a_all // ba),
@@ -159,26 +175,27 @@ def preferences_fused(states, d: Dictionary, w: ActionWeights, params, blocks=No
 
 
 def action_preferences_fused(states, d: Dictionary, alpha, action_codes, params, blocks=None,
-                             interpret: bool | None = None):
+                             interpret: bool | None = None, precision: str = "highest"):
     """:func:`action_preferences` through :func:`preferences_fused`."""
     w = action_weights(d, alpha, action_codes, params, HIGHEST)
-    return preferences_fused(states, d, w, params, blocks, interpret)
+    return preferences_fused(states, d, w, params, blocks, interpret, precision)
 
 
 @functools.lru_cache(maxsize=None)
-def fused_agrees(dtype_name: str, interpret: bool = False) -> bool:
+def fused_agrees(dtype_name: str, interpret: bool = False, precision: str = "highest") -> bool:
     """Whether :func:`action_preferences_fused` compiles, runs and agrees with the XLA form here
-    (once per dtype, on 200 states x 21 actions x 100 points); warns and returns False if not.
-    Answers the same inside a trace as outside (:func:`kdpp_jax.dictionary.run_concrete`)."""
+    (once per dtype and precision, on 200 states x 21 actions x 100 points); warns and returns
+    False if not. Answers the same inside a trace as outside
+    (:func:`kdpp_jax.dictionary.run_concrete`)."""
     try:
-        return _fused_probe(dtype_name, interpret)
+        return _fused_probe(dtype_name, interpret, precision)
     except Exception as e:  # noqa: BLE001 - any lowering failure means: not available here
         warnings.warn(f"the fused preferences kernel does not run here ({type(e).__name__}: {e})",
                       RuntimeWarning, stacklevel=2)
         return False
 
 
-def _fused_probe(dtype_name: str, interpret: bool) -> bool:
+def _fused_probe(dtype_name: str, interpret: bool, precision: str = "highest") -> bool:
     """The probe of :func:`fused_agrees`."""
     rng = np.random.default_rng(0)
     dt = np.dtype(jnp.dtype(dtype_name))
@@ -188,7 +205,8 @@ def _fused_probe(dtype_name: str, interpret: bool) -> bool:
                    np.eye(1, dtype=dt), np.asarray(100, np.int32))
     alpha = rng.normal(size=128).astype(dt)
     args = (s, d, alpha, codes, KernelParams(dt.type(1.5), dt.type(2.0)))
-    out = run_concrete(functools.partial(action_preferences_fused, interpret=interpret), *args)
+    out = run_concrete(functools.partial(action_preferences_fused, interpret=interpret,
+                                         precision=precision), *args)
     ref = run_concrete(action_preferences, *args)
     err = float(np.max(np.abs(out - ref)) / np.max(np.abs(ref)))
     agree = err < (1e-5 if dt.itemsize < 8 else 1e-12)

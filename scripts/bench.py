@@ -214,10 +214,10 @@ def bench_preferences(sizes, ceilings, quick: bool) -> list[dict]:
         fused_blocks,
     )
 
-    def fused_here(dtype):
+    def fused_here(dtype, precision="highest"):
         if jax.default_backend() != "gpu":
             return False  # interpret mode elsewhere: a correctness check, not a benchmark
-        return fused_agrees(dtype)
+        return fused_agrees(dtype, precision=precision)
 
     params = KernelParams(4.0, 4.0)  # wide enough that the kernel is not ~0 in 24 dimensions
     rows = part_rows()
@@ -242,6 +242,8 @@ def bench_preferences(sizes, ceilings, quick: bool) -> list[dict]:
             variants += [("direct", "float32", "highest"), ("direct", "float32", "default")]
         if fused_here("float32"):  # one Pallas kernel, K_s kept on chip (GPU only)
             variants.append(("fused", "float32", "highest"))
+        if fused_here("float32", "tf32x3"):  # the same with Triton's TF32x3 tensor-core dots
+            variants.append(("fused", "float32", "tf32x3"))
         if n * m <= 5e7 and fused_here("float64"):
             variants.append(("fused", "float64", "highest"))
         for form, dtype, prec in variants:
@@ -253,7 +255,8 @@ def bench_preferences(sizes, ceilings, quick: bool) -> list[dict]:
                     s, dd, al, co, params, ch, p))
                 flops, exps = mm_flops, float(n) * m
             elif form == "fused":
-                f = jax.jit(lambda s, dd, al, co: action_preferences_fused(s, dd, al, co, params))
+                f = jax.jit(lambda s, dd, al, co, pr=prec: action_preferences_fused(
+                    s, dd, al, co, params, precision=pr))
                 tiles = -(-a // fused_blocks(a)[2])  # each action tile recomputes its exps
                 flops, exps = 2.0 * n * m * ds * tiles + 2.0 * n * m * a, float(n) * m * tiles
             else:

@@ -100,3 +100,31 @@ def test_fused_probe_agrees_in_interpret_mode(x64):
     seen = []
     jax.jit(lambda x: seen.append(fused_agrees("float64", interpret=True)) or x)(1.0)
     assert seen == [True]
+
+
+def test_fused_kernel_precisions(x64, rng):
+    """``precision = "tf32x3"`` is a float32 form (Triton's TF32x3 dots on a GPU; interpreted
+    here it runs as true float32, the same values as ``"highest"``); the probe answers for it, and
+    a name it does not know, or tf32x3 in float64, is refused."""
+    import pytest
+
+    from kdpp_jax.preferences import action_preferences_fused, fused_agrees
+
+    d, alpha, codes = setup(rng, dtype=jnp.float32)
+    codes = np.asarray(codes, np.float32)
+    states = rng.uniform(-1, 1, size=(21, 3)).astype(np.float32)
+    params = KernelParams(np.float32(1.2), np.float32(3.0))
+    args = (states, d, alpha, codes, params)
+    high = action_preferences_fused(*args, interpret=True)
+    split = action_preferences_fused(*args, interpret=True, precision="tf32x3")
+    assert split.dtype == np.float32
+    np.testing.assert_array_equal(split, high)
+    ref = np_preferences(states.astype(np.float64), d, alpha, codes)
+    np.testing.assert_allclose(split, ref, rtol=1e-4, atol=1e-5)
+    fused_agrees.cache_clear()
+    assert fused_agrees("float32", interpret=True, precision="tf32x3")
+    with pytest.raises(ValueError, match="precision must be one of"):
+        action_preferences_fused(*args, interpret=True, precision="tf32")
+    with pytest.raises(ValueError, match="float32 form"):
+        action_preferences_fused(states.astype(np.float64), d, alpha, codes, PARAMS,
+                                 interpret=True, precision="tf32x3")
