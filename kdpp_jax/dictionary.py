@@ -102,7 +102,9 @@ GROWTH_BLOCK = 32
 #: the survivors, so XLA's GPU runtime copies its condition to the host and waits each step
 #: (about 30 us on an H200, 48 such waits in a hand-size update); four blocks a step cut the
 #: growth's waits to a quarter for at most three blocks of work on offers that are not there
-#: (no point is ever taken from them). On the CPU a step costs no wait, so one block a step.
+#: (no point is ever taken from them): on an H100 the hand-size growth took 2.40 against 2.68 ms
+#: from the host (docs/performance.md, 2026-12-21). On the CPU a step costs no wait, so one block
+#: a step.
 GPU_GROWTH_GROUP = 4
 
 
@@ -375,6 +377,7 @@ def grow_dictionary(
 
     init = (jnp.zeros((), jnp.int32), jnp.zeros((bp, bp), dtype), jnp.zeros((bp,), jnp.int32),
             jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
+
     def step(carry):  # ``group`` blocks; those past the survivors offer nothing
         return jax.lax.fori_loop(0, group, lambda _, cr: body(cr), carry) if group > 1 else \
             body(carry)
