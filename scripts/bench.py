@@ -404,6 +404,81 @@ def with_chunk_size(x, chunk: int):
                 config=dataclasses.replace(x["config"], chunk_size=chunk))
 
 
+def update_parts(learner, state, new, growth, grow_jit, params, sigma, d1, samples) -> dict:
+    """``{part: (jitted function, arguments)}`` of :func:`bench_update`'s parts before the whole
+    update, each on every dictionary slot: the growth (``growth(d, new, inv, inner=, group=)``,
+    ``grow_jit`` its jitted default form) in its forms, and from the grown dictionary ``d1`` and the appended store ``samples`` the
+    regression's pieces (the kept ``P P^T``'s in float64, the recomputed equations in float32)."""
+    import jax
+    import jax.numpy as jnp
+
+    from kdpp_jax.linalg import factor_solve
+    from kdpp_jax.regression import dual_weights, factor_system, solve_dual_weights
+
+    h = state.hyper
+    parts = {"dictionary growth": (grow_jit, (state.dictionary, new, state.inv))}
+    if jax.default_backend() == "gpu":  # both in-block forms side by side
+        from kdpp_jax.dictionary import pallas_agrees
+
+        forms = ("xla", "pallas") if pallas_agrees(jnp.dtype(learner.dtype).name) else ("xla",)
+        for inner in forms:
+            parts[f"  growth, {inner} in-block pass"] = (
+                jax.jit(functools.partial(growth, inner=inner)),
+                (state.dictionary, new, state.inv))
+        # the loop's host waits: one block per step instead of GPU_GROWTH_GROUP
+        parts["  growth, one block per loop step"] = (
+            jax.jit(functools.partial(growth, group=1)), (state.dictionary, new, state.inv))
+
+    def equations(d1, alpha, samples):
+        return learner.normal_equations(d1, alpha, samples, params, h.gamma, h.eta)
+
+    if learner.incremental_gram:
+        # with run.gram_inverse, the inverse of the grown factor (None without), extended from
+        # the state's, is its own part, and the parts after it take it as an input
+        inverse_jit = jax.jit(learner.factor_inverse)
+        inv1 = inverse_jit(state.inv, state.dictionary, d1)
+
+        def gram_update(state, d1, samples, new, inv):
+            return learner.update_gram(state.gram, state.dictionary, d1, samples, new, True,
+                                       params, inv)
+
+        def targets(d1, alpha, samples, inv):
+            u, finite, _ = learner.targets(d1, alpha, samples, params, h.gamma, h.eta)
+            return factor_solve(d1.chol, u, learner.precision, learner.solve, inv=inv), finite
+
+        gram1 = jax.jit(gram_update)(state, d1, samples, new, inv1)
+        rhs1 = jax.jit(targets)(d1, state.alpha, samples, inv1)[0]
+
+        def solve(gram, chol, rhs, inv):
+            factor, info = factor_system(gram, sigma, learner.factor, learner.precision)
+            return (dual_weights(chol, factor, rhs, learner.precision, learner.solve, inv),
+                    info.ok)
+
+        if learner.gram_inverse:
+            from kdpp_jax.linalg import lower_inverse_by_solve
+
+            parts["inverse of the grown factor"] = (inverse_jit,
+                                                    (state.inv, state.dictionary, d1))
+            parts["(the inverse from scratch instead, recursive halving)"] = (
+                jax.jit(learner.kept_inverse), (d1,))
+            parts["(the inverse by one solve against the identity instead)"] = (
+                jax.jit(lambda d: lower_inverse_by_solve(d.chol, learner.precision,
+                                                         learner.solve)), (d1,))
+        parts["P P^T update (new samples, new points)"] = (
+            jax.jit(gram_update), (state, d1, samples, new, inv1))
+        parts["targets + P y"] = (jax.jit(targets), (d1, state.alpha, samples, inv1))
+        parts["factor + solve"] = (jax.jit(solve), (gram1, d1.chol, rhs1, inv1))
+        # what the kept P P^T and its update replace: the normal equations from scratch
+        parts["(recomputing the normal equations instead)"] = (
+            jax.jit(equations), (d1, state.alpha, samples))
+    else:
+        eqs1 = jax.jit(equations)(d1, state.alpha, samples)[0]
+        parts["targets + normal equations (recomputed)"] = (
+            jax.jit(equations), (d1, state.alpha, samples))
+        parts["factor + solve"] = (jax.jit(lambda c, e: solve_dual_weights(
+            c, e, sigma, learner.precision, learner.solve, learner.factor)), (d1.chol, eqs1))
+    return parts
+
 def bench_update(quick: bool) -> list[dict]:
     """One learning update as the learner does it (``Learner.regression`` after growth), in its
     parts. Float64 keeps ``P P^T`` and updates it; float32 recomputes the normal equations. Both
@@ -416,8 +491,7 @@ def bench_update(quick: bool) -> list[dict]:
     from kdpp_jax.dictionary import grow_dictionary
     from kdpp_jax.gram import stored_gram
     from kdpp_jax.learner import dpp_normal_equations
-    from kdpp_jax.linalg import factor_solve
-    from kdpp_jax.regression import dual_weights, factor_system, solve_dual_weights
+    from kdpp_jax.regression import solve_dual_weights
     from kdpp_jax.samples import append_samples
 
     sigma = 0.01
@@ -477,10 +551,7 @@ def bench_update(quick: bool) -> list[dict]:
                                    block_sizes=learner.block_sizes)
 
         def update(state, new):  # as Learner.iteration does it, lines 7-20
-            d, info = grow_dictionary(
-                state.dictionary, new.obs, codes[new.action], jnp.ones(new.action.shape, bool),
-                params, h.tol, h.jitter, precision=learner.precision, solve=learner.solve,
-                block_sizes=learner.block_sizes, inv=state.inv)
+            d, info = growth(state.dictionary, new, state.inv)
             samples, dropped = append_samples(state.samples, new)
             out = learner.regression_on_block(state, d, samples, new, dropped == 0)
             return out[0], out[1], d.count, info.added
@@ -488,69 +559,11 @@ def bench_update(quick: bool) -> list[dict]:
         grow_jit = jax.jit(growth)
         d1, _ = grow_jit(state.dictionary, new, state.inv)
         samples = append_samples(state.samples, new)[0]
-        parts = {"dictionary growth": (grow_jit, (state.dictionary, new, state.inv))}
-        if jax.default_backend() == "gpu":  # both in-block forms side by side
-            from kdpp_jax.dictionary import pallas_agrees
-
-            for inner in ("xla", "pallas") if pallas_agrees(jnp.dtype(dtype).name) else ("xla",):
-                parts[f"  growth, {inner} in-block pass"] = (
-                    jax.jit(functools.partial(growth, inner=inner)),
-                    (state.dictionary, new, state.inv))
-            # the loop's host waits: one block per step instead of GPU_GROWTH_GROUP
-            parts["  growth, one block per loop step"] = (
-                jax.jit(functools.partial(growth, group=1)), (state.dictionary, new, state.inv))
-
-        def equations(d1, alpha, samples):
-            return learner.normal_equations(d1, alpha, samples, params, h.gamma, h.eta)
-
-        if learner.incremental_gram:
-            # with run.gram_inverse, the inverse of the grown factor (None without), extended from
-            # the state's, is its own part, and the parts after it take it as an input
-            inverse_jit = jax.jit(learner.factor_inverse)
-            inv1 = inverse_jit(state.inv, state.dictionary, d1)
-
-            def gram_update(state, d1, samples, new, inv):
-                return learner.update_gram(state.gram, state.dictionary, d1, samples, new, True,
-                                           params, inv)
-
-            def targets(d1, alpha, samples, inv):
-                u, finite, _ = learner.targets(d1, alpha, samples, params, h.gamma, h.eta)
-                return factor_solve(d1.chol, u, learner.precision, learner.solve, inv=inv), finite
-
-            gram1 = jax.jit(gram_update)(state, d1, samples, new, inv1)
-            rhs1 = jax.jit(targets)(d1, state.alpha, samples, inv1)[0]
-
-            def solve(gram, chol, rhs, inv):
-                factor, info = factor_system(gram, sigma, learner.factor, learner.precision)
-                return (dual_weights(chol, factor, rhs, learner.precision, learner.solve, inv),
-                        info.ok)
-
-            if learner.gram_inverse:
-                from kdpp_jax.linalg import lower_inverse_by_solve
-
-                parts["inverse of the grown factor"] = (inverse_jit,
-                                                        (state.inv, state.dictionary, d1))
-                parts["(the inverse from scratch instead, recursive halving)"] = (
-                    jax.jit(learner.kept_inverse), (d1,))
-                parts["(the inverse by one solve against the identity instead)"] = (
-                    jax.jit(lambda d: lower_inverse_by_solve(d.chol, learner.precision,
-                                                             learner.solve)), (d1,))
-            parts["P P^T update (new samples, new points)"] = (
-                jax.jit(gram_update), (state, d1, samples, new, inv1))
-            parts["targets + P y"] = (jax.jit(targets), (d1, state.alpha, samples, inv1))
-            parts["factor + solve"] = (jax.jit(solve), (gram1, d1.chol, rhs1, inv1))
-            # what the kept P P^T and its update replace: the normal equations from scratch
-            parts["(recomputing the normal equations instead)"] = (
-                jax.jit(equations), (d1, state.alpha, samples))
-        else:
-            eqs1 = jax.jit(equations)(d1, state.alpha, samples)[0]
-            parts["targets + normal equations (recomputed)"] = (
-                jax.jit(equations), (d1, state.alpha, samples))
-            parts["factor + solve"] = (jax.jit(lambda c, e: solve_dual_weights(
-                c, e, sigma, learner.precision, learner.solve, learner.factor)), (d1.chol, eqs1))
+        # the hand.toml-sized column times the learner's whole update (on the leading block)
+        # alone
+        parts = {} if capacity else update_parts(learner, state, new, growth, grow_jit, params,
+                                                 sigma, d1, samples)
         update_jit = jax.jit(update)
-        if capacity:  # the parts above run on every slot; the learner's update on the block
-            parts = {}
         parts["whole update"] = (update_jit, (state, new))
         for part, (f, args) in parts.items():
             t, first = timeit(f, *args, repeats=10, budget_s=20.0)
