@@ -84,13 +84,32 @@ def action_preferences_streamed(states, d: Dictionary, alpha, action_codes, para
 
 FUSED_BLOCK_N, FUSED_BLOCK_M = 64, 64  # states per program, dictionary points per step
 FUSED_MAX_BLOCK_A = 128  # actions per program: all of them up to 128 (power of two), else tiles
+#: the TF32x3 form's states per program and Triton launch settings where the action tile is at
+#: most 64 wide: a sweep of tiles (32-256 states x 32-128 points), warps (4, 8) and stages (1-4)
+#: at N = 1e6, |A| = 41, M = 2e4 on an H200 (docs/performance.md, "Tuning the fused kernel")
+#: gave 71.7 ms at 128 states x 64 points, 4 warps, 1 stage, against 91.9 ms at Triton's default
+#: launch of 64 x 64; with 128-action tiles (the hand) the 128 x 128 accumulator would not fit
+#: in registers beside the rest, so those keep 64 states and the defaults
+FUSED_TF32X3_BLOCK_N, FUSED_TF32X3_LAUNCH = 128, (4, 1)
 
 
-def fused_blocks(num_actions: int) -> tuple[int, int, int]:
+def fused_blocks(num_actions: int, precision: str = "highest") -> tuple[int, int, int]:
     """(states, dictionary points, actions) per program and step: an action tile of the smallest
     power of two >= |A| (>= 16) up to 128, so that arms (|A| <= 41) compute each exp once and the
-    hand's 625 actions take 5 tiles of 128 (the accumulator stays 64 x 128 in registers)."""
-    return FUSED_BLOCK_N, FUSED_BLOCK_M, min(_next_pow2(num_actions, 16), FUSED_MAX_BLOCK_A)
+    hand's 625 actions take 5 tiles of 128 (the accumulator stays 64 x 128 in registers); with
+    ``precision="tf32x3"`` and a tile of at most 64 actions, :data:`FUSED_TF32X3_BLOCK_N`
+    states."""
+    ba = min(_next_pow2(num_actions, 16), FUSED_MAX_BLOCK_A)
+    bn = FUSED_TF32X3_BLOCK_N if precision == "tf32x3" and ba <= 64 else FUSED_BLOCK_N
+    return bn, FUSED_BLOCK_M, ba
+
+
+def fused_launch(num_actions: int, precision: str = "highest") -> tuple[int | None, int | None]:
+    """Triton's ``(num_warps, num_stages)`` for :func:`preferences_fused`'s default tiles (None:
+    Triton's own): :data:`FUSED_TF32X3_LAUNCH` where :func:`fused_blocks` widens the tile."""
+    if precision == "tf32x3" and fused_blocks(num_actions, precision)[0] == FUSED_TF32X3_BLOCK_N:
+        return FUSED_TF32X3_LAUNCH
+    return None, None
 
 
 def _next_pow2(x: int, least: int) -> int:
@@ -121,7 +140,8 @@ def _fused_kernel(xs_ref, sn_ref, xd_ref, dn_ref, wt_ref, o_ref, *, block_m: int
 
 
 def preferences_fused(states, d: Dictionary, w: ActionWeights, params, blocks=None,
-                      interpret: bool | None = None, precision: str = "highest"):
+                      interpret: bool | None = None, precision: str = "highest",
+                      num_warps: int | None = None, num_stages: int | None = None):
     """:func:`preferences_from_weights` as one Pallas kernel, ``(N, ds) -> (N, |A|)``: its
     matmuls true float32 or float64 (``precision = "highest"``) or, in float32, Triton's
     ``TF32x3`` (``"tf32x3"``, :data:`FUSED_PRECISIONS`; interpreted, off a GPU, it runs as
@@ -132,7 +152,10 @@ def preferences_fused(states, d: Dictionary, w: ActionWeights, params, blocks=No
     and padded states and actions are cut off, so padding never changes a result (tested against
     the XLA form in interpret mode). Memory: the inputs and the ``(N, |A|)`` output only.
     ``interpret=None`` runs the kernel compiled on a GPU and interpreted (slowly, for checking)
-    elsewhere.
+    elsewhere. ``blocks``: (states, dictionary points, actions) per program and step (None:
+    :func:`fused_blocks`); ``num_warps``, ``num_stages``: Triton's launch settings (None with
+    ``blocks`` None: :func:`fused_launch`; None with ``blocks`` given: Triton's defaults; no
+    effect when interpreted).
     """
     from jax.experimental import pallas as pl
 
@@ -146,7 +169,11 @@ def preferences_fused(states, d: Dictionary, w: ActionWeights, params, blocks=No
     dot_precision = HIGHEST if interpret else FUSED_PRECISIONS[precision]
     n, ds = states.shape
     c, a = w.weights.shape[1], w.weights.shape[0]
-    bn, bm, ba = fused_blocks(a) if blocks is None else blocks
+    if blocks is None:
+        blocks = fused_blocks(a, precision)
+        if num_warps is None and num_stages is None:
+            num_warps, num_stages = fused_launch(a, precision)
+    bn, bm, ba = blocks
     dsp = _next_pow2(ds, 16)
     npad, cpad, apad = -n % bn, -c % bm, -a % ba
     inv = 1.0 / params.state_length_scale
@@ -170,15 +197,27 @@ def preferences_fused(states, d: Dictionary, w: ActionWeights, params, blocks=No
         out_specs=pl.BlockSpec((bn, ba), lambda i, j: (i, j)),
         out_shape=jax.ShapeDtypeStruct((n_all, a_all), xs.dtype),
         interpret=interpret,
+        **_launch_settings(interpret, num_warps, num_stages),
     )(xs, sn, xd, dn, wt)
     return out[:n, :a]
 
 
+def _launch_settings(interpret: bool, num_warps, num_stages) -> dict:
+    """``pallas_call``'s Triton compiler parameters, if any are set and the kernel is compiled."""
+    if interpret or (num_warps is None and num_stages is None):
+        return {}
+    from jax.experimental.pallas import triton as plgpu
+
+    return {"compiler_params": plgpu.CompilerParams(num_warps=num_warps, num_stages=num_stages)}
+
+
 def action_preferences_fused(states, d: Dictionary, alpha, action_codes, params, blocks=None,
-                             interpret: bool | None = None, precision: str = "highest"):
+                             interpret: bool | None = None, precision: str = "highest",
+                             num_warps: int | None = None, num_stages: int | None = None):
     """:func:`action_preferences` through :func:`preferences_fused`."""
     w = action_weights(d, alpha, action_codes, params, HIGHEST)
-    return preferences_fused(states, d, w, params, blocks, interpret, precision)
+    return preferences_fused(states, d, w, params, blocks, interpret, precision, num_warps,
+                             num_stages)
 
 
 @functools.lru_cache(maxsize=None)

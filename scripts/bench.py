@@ -257,7 +257,7 @@ def bench_preferences(sizes, ceilings, quick: bool) -> list[dict]:
             elif form == "fused":
                 f = jax.jit(lambda s, dd, al, co, pr=prec: action_preferences_fused(
                     s, dd, al, co, params, precision=pr))
-                tiles = -(-a // fused_blocks(a)[2])  # each action tile recomputes its exps
+                tiles = -(-a // fused_blocks(a, prec)[2])  # each action tile recomputes its exps
                 flops, exps = 2.0 * n * m * ds * tiles + 2.0 * n * m * a, float(n) * m * tiles
             else:
                 dchunk = max(1, min(n, int(2e8 // (a * m))))

@@ -128,3 +128,38 @@ def test_fused_kernel_precisions(x64, rng):
     with pytest.raises(ValueError, match="float32 form"):
         action_preferences_fused(states.astype(np.float64), d, alpha, codes, PARAMS,
                                  interpret=True, precision="tf32x3")
+
+
+def test_fused_tiles_and_launch_settings(x64, rng):
+    """The TF32x3 form's wider state tiles and Triton launch apply only where the action tile is
+    at most 64 wide; launch settings reach ``pallas_call`` only when compiled, and tiles and
+    launch settings never change a result (interpret mode, float32)."""
+    from kdpp_jax.preferences import (
+        FUSED_BLOCK_N,
+        FUSED_TF32X3_BLOCK_N,
+        FUSED_TF32X3_LAUNCH,
+        _launch_settings,
+        action_preferences_fused,
+        fused_blocks,
+        fused_launch,
+    )
+
+    assert fused_blocks(41, "tf32x3")[0] == FUSED_TF32X3_BLOCK_N
+    assert fused_launch(41, "tf32x3") == FUSED_TF32X3_LAUNCH
+    for a, prec in [(625, "tf32x3"), (41, "highest"), (625, "highest")]:
+        assert fused_blocks(a, prec)[0] == FUSED_BLOCK_N and fused_launch(a, prec) == (None, None)
+    assert fused_blocks(625, "tf32x3")[2] == 128 and fused_blocks(41, "tf32x3")[2] == 64
+    assert _launch_settings(True, 4, 1) == {} and _launch_settings(False, None, None) == {}
+    params = _launch_settings(False, 8, 2)["compiler_params"]
+    assert (params.num_warps, params.num_stages) == (8, 2)
+
+    d, alpha, codes = setup(rng, dtype=jnp.float32)
+    codes = np.asarray(codes, np.float32)
+    states = rng.uniform(-1, 1, size=(150, 3)).astype(np.float32)  # > one 128-state tile
+    p32 = KernelParams(np.float32(1.2), np.float32(3.0))
+    base = action_preferences_fused(states, d, alpha, codes, p32, interpret=True)
+    for blocks, nw, ns in [((128, 32, 16), 4, 1), ((32, 64, 16), 8, None), (None, 2, 3)]:
+        out = action_preferences_fused(states, d, alpha, codes, p32, blocks=blocks,
+                                       interpret=True, precision="tf32x3", num_warps=nw,
+                                       num_stages=ns)
+        np.testing.assert_allclose(out, base, rtol=1e-5, atol=1e-6)
