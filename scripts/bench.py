@@ -1207,6 +1207,39 @@ def bench_seeds(configs, seeds_list, iterations: int, extra_sets) -> list[dict]:
 
 # ---------------------------------------------------------------------------------------------
 
+#: the preferences' error against float64 at which a float32 form counts as accurate enough for
+#: the target (float32's own 4e-7 to 4e-6 passes; TF32's 2.4e-4 to 9.5e-4, above the ALD
+#: threshold TOL = 1e-4, does not: docs/performance.md, "All-action preferences")
+PREFS_TARGET_ERR = 1e-5
+
+
+def prefs_target_lines(prefs: list[dict]) -> list[str]:
+    """Per size, among the float32 rows within :data:`PREFS_TARGET_ERR` of float64 (any form but
+    the direct baseline): the row nearest its own floor with calls queued (each row's floor is
+    that of its own matmul precision), its multiple of that floor from the host and queued,
+    whether that is within the target's 2x, and the fastest such row if it is another."""
+    lines = []
+    for size in dict.fromkeys(r["size"] for r in prefs):
+        ok = [r for r in prefs if r["size"] == size and r["dtype"] == "float32"
+              and r["form"] != "direct" and r["rel_err_vs_float64"] <= PREFS_TARGET_ERR]
+        if not ok:
+            lines.append(f"{size}: no float32 row within {PREFS_TARGET_ERR:.0e} of float64")
+            continue
+        best = min(ok, key=lambda r: r["seconds_queued"] / r["floor_s"])
+        x, xq = best["seconds"] / best["floor_s"], best["seconds_queued"] / best["floor_s"]
+        verdict = ("within 2x" if x <= 2 else "within 2x queued only" if xq <= 2
+                   else "not within 2x")
+        line = (f"{size}: nearest its floor {best['form']} {best['precision']} "
+                f"{best['seconds_queued'] * 1e3:.2f} ms queued, {x:.2f}x the floor from the host, "
+                f"{xq:.2f}x queued: {verdict}")
+        fastest = min(ok, key=lambda r: r["seconds_queued"])
+        if fastest is not best:
+            line += (f" (fastest: {fastest['form']} {fastest['precision']} "
+                     f"{fastest['seconds_queued'] * 1e3:.2f} ms queued)")
+        lines.append(line)
+    return [""] + lines if lines else []
+
+
 def print_tables(device, ceilings, rows):
     print(f"# kdpp-jax benchmarks on {device}")
     if ceilings:
@@ -1223,6 +1256,8 @@ def print_tables(device, ceilings, rows):
                   f"{r['seconds_queued'] * 1e3:.2f} | {r['floor_s'] * 1e3:.2f} | "
                   f"{r['fraction_of_floor']:.0%} | {r['fraction_of_floor_queued']:.0%} | "
                   f"{r['rel_err_vs_float64']:.1e} |")
+        for line in prefs_target_lines(prefs):
+            print(line)
     dpp = [r for r in rows if r["bench"] == "dpp"]
     if dpp:
         print("\nDPP iteration (10-DOF arm, float64), refactoring vs the kept factor")

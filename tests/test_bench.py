@@ -177,6 +177,32 @@ def test_preference_bench_rows_and_errors(x64):
     assert factored["flops"] == 2.0 * 40 * 30 * (4 + 9)
 
 
+def test_prefs_target_lines_judge_each_accurate_row_against_its_floor():
+    """The target summary skips rows too inaccurate (TF32) and the direct baseline, judges the
+    accurate row nearest its own floor (queued), says whether it is within 2x, and names the
+    fastest accurate row where that is another."""
+    import bench
+
+    def row(size, form, prec, t, tq, floor, err, dtype="float32"):
+        return dict(size=size, form=form, dtype=dtype, precision=prec, seconds=t,
+                    seconds_queued=tq, floor_s=floor, rel_err_vs_float64=err)
+
+    prefs = [row("a", "factored", "highest", 3.0, 2.5, 1.0, 4e-7),
+             row("a", "factored", "default", 1.1, 1.0, 0.9, 2.4e-4),  # near its floor, TF32's error
+             row("a", "direct", "highest", 1.0, 1.0, 1.0, 1e-7),  # the baseline: never counted
+             row("a", "fused", "tf32x3", 1.5, 1.4, 1.0, 5e-7),
+             row("a", "factored", "bf16x3", 1.3, 1.2, 0.3, 4e-6),  # fastest, 4x its floor
+             row("b", "factored", "highest", 3.0, 1.8, 1.0, 4e-7),
+             row("c", "factored", "highest", 3.0, 2.9, 1.0, 4e-7),
+             row("d", "factored", "default", 1.0, 1.0, 1.0, 1e-3)]
+    lines = bench.prefs_target_lines(prefs)[1:]
+    assert len(lines) == 4
+    assert "fused tf32x3" in lines[0] and "1.50x the floor from the host" in lines[0]
+    assert "within 2x (fastest: factored bf16x3 1200.00 ms queued)" in lines[0]
+    assert lines[1].endswith("within 2x queued only") and lines[2].endswith("not within 2x")
+    assert lines[3].startswith("d: no float32 row")
+
+
 def test_floor_is_the_slowest_resource():
     import bench
 
