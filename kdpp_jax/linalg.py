@@ -296,6 +296,33 @@ def right_looking_cholesky(matrix, block: int) -> jax.Array:
     return jnp.tril(a)
 
 
+def right_looking_cholesky_by_products(matrix, block: int, precision=HIGHEST) -> jax.Array:
+    """Lower Cholesky factor of a symmetric positive definite ``A (N, N)`` from its lower
+    triangle, right-looking in blocks of ``block`` columns, with every FLOP but the diagonal
+    blocks' in matmuls at ``precision``: factor the diagonal block (one ``block``-row call),
+    invert it (one ``block x block`` triangular solve against the identity), form the panel
+    below as ``A_ij L_jj^-T`` (a product, not a panel-wide solve) and subtract the panel's
+    product with itself from the trailing matrix in one matmul. A candidate for the GPU (a
+    batch of seeds' systems makes these batched matmuls, where a batched factorisation or panel
+    solve is built for small matrices); ``scripts/bench_cholesky.py`` times it beside the other
+    forms. The explicit diagonal inverses add rounding of the order of those blocks' condition
+    numbers (the square roots of the matrix's at most); tested against numpy."""
+    n = matrix.shape[0]
+    a = matrix
+    for j in range(0, n, block):
+        e = min(j + block, n)
+        diag = jax.lax.linalg.cholesky(a[j:e, j:e], symmetrize_input=False)
+        a = a.at[j:e, j:e].set(diag)
+        if e == n:
+            break
+        d_inv = jax.lax.linalg.triangular_solve(diag, jnp.eye(e - j, dtype=a.dtype),
+                                                left_side=True, lower=True)
+        panel = jnp.matmul(a[e:, j:e], d_inv.T, precision=precision)
+        a = a.at[e:, j:e].set(panel)
+        a = a.at[e:, e:].add(-jnp.matmul(panel, panel.T, precision=precision))
+    return jnp.tril(a)
+
+
 def cholesky(matrix, precision=HIGHEST, method: str = "xla") -> jax.Array:
     """Lower Cholesky factor of an SPD matrix in the form ``method`` names (module docstring), or
     ``"in_place"``: :func:`cholesky_in_place` (internal, for the dual baselines)."""

@@ -392,3 +392,47 @@ def test_arm_kinematics_bench_swaps_the_form_and_restores_it():
         assert arm.end_effector is bak.sequential_sum
         raise RuntimeError
     assert arm.end_effector is bak.FORMS["cumsum"]
+
+
+def test_tune_fused_parses_configs_and_sweeps(tmp_path):
+    """The fused kernel's sweep: configurations parse (bad ones refused), the library's defaults
+    run first and once, every row agrees with the XLA form, and the JSON holds the rows
+    (interpreted here: the times mean nothing)."""
+    import json
+
+    import tune_fused as tf
+
+    assert tf.parse_config("128x64:4:1") == (128, 64, 4, 1)
+    assert tf.parse_config("64x32") == (64, 32, None, None)
+    assert tf.parse_config("64x32:-:2").label() == "64x32:-:2"
+    for bad in ("12x", "64x64:4:1:2", "0x64", "64x64:0", "ax64"):
+        with pytest.raises(ValueError, match="STATESxPOINTS"):
+            tf.parse_config(bad)
+    out = tmp_path / "tune.json"
+    assert tf.main(["--quick", "--configs", "32x16:4:1,128x64:4:1", "--json", str(out)]) == 0
+    saved = json.loads(out.read_text())
+    rows = saved["rows"]
+    assert [r["default"] for r in rows] == [True, False]  # 128x64:4:1 is the default: not twice
+    assert (rows[1]["states"], rows[1]["points"], rows[1]["num_warps"]) == (32, 16, 4)
+    assert all(r["rel_err_vs_float32"] < 1e-5 and r["seconds"] > 0 for r in rows)
+    assert saved["precision"] == "tf32x3" and saved["actions"] == 41
+
+
+def test_cholesky_bench_forms_agree_with_numpy(tmp_path):
+    """Every Cholesky form of bench_cholesky factors the learner-like system (one and a vmapped
+    batch) to numpy's factor; single-block forms are skipped; bad sizes are refused."""
+    import json
+
+    import bench_cholesky as bc
+
+    rows = bc.run({"one": (80, 1), "three": (80, 3)}, blocks=(32, 128), repeats=1,
+                  log=lambda s: None)
+    forms = {r["form"] for r in rows}
+    assert forms == {"xla", "left-looking 32", "right-looking, solves 32",
+                     "right-looking, products 32"}  # 128 >= C: one call, not timed again
+    assert len(rows) == 8 and all(r["rel_err_vs_numpy"] < 1e-12 for r in rows)
+    out = tmp_path / "c.json"
+    assert bc.main(["--quick", "--sizes", "small", "--json", str(out)]) == 0
+    assert {r["size"] for r in json.loads(out.read_text())["rows"]} == {"small"}
+    with pytest.raises(SystemExit):
+        bc.main(["--quick", "--sizes", "huge"])

@@ -149,6 +149,32 @@ def test_blocked_cholesky_matches_float64_reference(x64, rng, block):
     assert np.all(np.triu(got, 1) == 0)
 
 
+@pytest.mark.parametrize("block", [16, 32, 70, 128])  # a short last block, one block, too big
+def test_right_looking_cholesky_by_products_matches_float64_reference(x64, rng, block):
+    """The right-looking form with the panels as products with the diagonal blocks' inverses:
+    the factor of a moderately conditioned SPD matrix from its lower triangle (the upper one
+    garbage), and under vmap a batch of different matrices."""
+    from kdpp_jax.linalg import right_looking_cholesky_by_products
+
+    def spd_of(seed):
+        a = np.random.default_rng(seed).normal(size=(70, 75))
+        return a @ a.T / 75 + 1e-3 * np.eye(70)
+
+    spd = spd_of(0)
+    ref = np.linalg.cholesky(spd)
+    messy = np.tril(spd) + np.triu(rng.normal(size=spd.shape), 1)
+    f = jax.jit(lambda x: right_looking_cholesky_by_products(x, block))
+    got = np.asarray(f(jnp.asarray(messy)))
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-11 * np.abs(ref).max())
+    assert np.all(np.triu(got, 1) == 0)
+    batch = np.stack([spd_of(s) for s in (1, 2, 3)])
+    got = np.asarray(jax.jit(jax.vmap(lambda x: right_looking_cholesky_by_products(x, block)))(
+        jnp.asarray(batch)))
+    for g, m in zip(got, batch):
+        r = np.linalg.cholesky(m)
+        np.testing.assert_allclose(g, r, rtol=0, atol=1e-11 * np.abs(r).max())
+
+
 @pytest.mark.parametrize("block", [None, 16, 32, 70])  # one call, blocked twice, one call
 def test_in_place_cholesky_matches_float64_reference(x64, rng, block):
     """The factor of the dual baselines' systems, as one call (from the upper triangle) and as
