@@ -49,8 +49,9 @@ class RunConfig:
     #: the form of the learner's wide triangular solves against the dictionary factor: "xla" (one
     #: solve) or "blocked" (matmuls and small diagonal solves); see kdpp_jax.linalg (KDPP only)
     triangular_solve: str = "xla"
-    #: the form of the Cholesky factorisation of the learner's M x M system: "xla" (one call) or
-    #: "blocked" (matmuls and small diagonal factors); see kdpp_jax.linalg (KDPP only)
+    #: the form of the Cholesky factorisation of the learner's M x M system: "xla" (one call),
+    #: "blocked" (left-looking: matmuls, small diagonal factors and panel solves) or
+    #: "right_looking" (matmuls and small diagonal factors); see kdpp_jax.linalg (KDPP only)
     cholesky: str = "xla"
     #: new dictionary points per step of the kept ``P P^T``'s update (float64 KDPP,
     #: :func:`kdpp_jax.gram.extend_gram`): each step costs two triangular solves against the

@@ -19,9 +19,11 @@ default until the GPU figures say otherwise. The Python loop over the ``C / bloc
 unrolled (static slices), so it is built for a fixed capacity.
 
 :func:`cholesky` is the same choice for the factor of the ``C x C`` system (``run.cholesky``):
-XLA's one call (LAPACK ``potrf``, cuSOLVER on a GPU), or a blocked left-looking factorisation
-whose ``C^3 / 3`` FLOPs are matmuls but for the ``block x block`` diagonal factors and the
-panel solves against them. Why: with seeds vmapped, XLA factors a batch of large matrices, and
+XLA's one call (LAPACK ``potrf``, cuSOLVER on a GPU), a blocked left-looking factorisation
+(``"blocked"``) whose ``C^3 / 3`` FLOPs are matmuls but for the ``block x block`` diagonal
+factors and the panel solves against them, or a right-looking one (``"right_looking"``,
+:func:`right_looking_cholesky_by_products`) whose panels are products with the diagonal blocks'
+inverses, so that only the diagonal blocks are not matmuls. Why: with seeds vmapped, XLA factors a batch of large matrices, and
 a batched factorisation routine is built for small ones; the blocked form makes the batch a
 batched matmul. ``"xla"`` stays the default until a GPU says otherwise.
 
@@ -44,7 +46,7 @@ from kdpp_jax.kernels import HIGHEST
 #: the forms :func:`lower_solve` takes (``run.triangular_solve``)
 TRIANGULAR_SOLVES = ("xla", "blocked")
 #: the forms :func:`cholesky` takes (``run.cholesky``)
-CHOLESKY_FORMS = ("xla", "blocked")
+CHOLESKY_FORMS = ("xla", "blocked", "right_looking")
 #: rows of L per step of the blocked forms
 SOLVE_BLOCK = 256
 
@@ -332,4 +334,6 @@ def cholesky(matrix, precision=HIGHEST, method: str = "xla") -> jax.Array:
         # the lower triangle as it is: the learners' systems are symmetric up to rounding, and
         # symmetrising first is one more C x C pass (0.13 ms of a 4096-slot update on an H200)
         return jax.lax.linalg.cholesky(matrix, symmetrize_input=False)
+    if method == "right_looking":
+        return right_looking_cholesky_by_products(matrix, SOLVE_BLOCK, precision)
     return blocked_cholesky(matrix, precision)

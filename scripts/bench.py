@@ -359,9 +359,10 @@ def build_update_inputs(dtype, quick: bool, capacity: int | None = None):
 
 
 def update_learner(x, dtype, precision="highest", solve="xla", gram_block=None,
-                   gram_inverse=False):
+                   gram_inverse=False, factor=None):
     """The learner (matmuls at ``precision``, a name of ``kdpp_jax.kernels.MATMUL_PRECISIONS``;
-    triangular solves and the system's factorisation in the form ``solve``, ``kdpp_jax.linalg``;
+    triangular solves and the system's factorisation in the form ``solve``, ``kdpp_jax.linalg``,
+    or the factorisation in the form ``factor`` if given;
     ``gram_block`` new points per step of the kept ``P P^T``'s update, None: the default;
     ``gram_inverse``: ``run.gram_inverse``) and its state for ``build_update_inputs``'s data cast
     to ``dtype``."""
@@ -381,7 +382,7 @@ def update_learner(x, dtype, precision="highest", solve="xla", gram_block=None,
     from kdpp_jax.gram import GRAM_BLOCK
 
     learner = make_learner(env, x["config"], precision_of(precision), dtype=dtype, solve=solve,
-                           factor=solve, gram_block=gram_block or GRAM_BLOCK,
+                           factor=factor or solve, gram_block=gram_block or GRAM_BLOCK,
                            gram_inverse=gram_inverse)
     d = cast(x["d"])
     state = learner.init()._replace(dictionary=d, samples=cast(x["store"]), gram=cast(x["gram"]),

@@ -201,7 +201,7 @@ def test_blocked_cholesky_fails_like_xla_and_jitter_recovers(x64, rng, monkeypat
     monkeypatch.setattr(linalg, "SOLVE_BLOCK", 8)
     a = rng.normal(size=(30, 20))
     singular = a @ a.T  # rank 20 < 30: not positive definite, singular from row 20 on
-    for method in ("xla", "blocked"):
+    for method in linalg.CHOLESKY_FORMS:
         assert not np.all(np.isfinite(linalg.cholesky(jnp.asarray(-np.eye(30)), HIGHEST, method)))
         chol, info = jax.jit(lambda m, f=method: cholesky_with_jitter(m, method=f))(
             jnp.asarray(singular))
@@ -212,8 +212,8 @@ def test_blocked_cholesky_fails_like_xla_and_jitter_recovers(x64, rng, monkeypat
 
 def test_learner_with_blocked_solves_learns_the_same(x64, monkeypatch):
     """Three iterations of a small arm with every wide solve and the system's Cholesky factor
-    blocked (8 rows per block, so the factor of capacity 96 takes 12) repeat the one-call
-    learner to rounding."""
+    blocked (8 rows per block, so the factor of capacity 96 takes 12; the factor left-looking,
+    and right-looking by products) repeat the one-call learner to rounding."""
     from envs.arm import PlanarArm
     from kdpp_jax.learner import LearnerConfig, make_learner
 
@@ -222,8 +222,8 @@ def test_learner_with_blocked_solves_learns_the_same(x64, monkeypatch):
                         max_iterations=3, dictionary_capacity=96, chunk_size=32,
                         state_length_scale=1.0)
     states = {}
-    for solve in ("xla", "blocked"):
-        learner = make_learner(PlanarArm(3), cfg, dtype=jnp.float64, solve=solve, factor=solve,
+    for solve, factor in (("xla", "xla"), ("blocked", "blocked"), ("blocked", "right_looking")):
+        learner = make_learner(PlanarArm(3), cfg, dtype=jnp.float64, solve=solve, factor=factor,
                                num_block_sizes=1)  # the whole capacity: 12 blocks of 8
         assert learner.block_sizes == (96,)
         step = jax.jit(learner.iteration)
@@ -231,8 +231,14 @@ def test_learner_with_blocked_solves_learns_the_same(x64, monkeypatch):
         for t in range(3):
             state, m = step(state, jax.random.PRNGKey(t))
             assert bool(m["solve_ok"])
-        states[solve] = state
-    a, b = states["xla"], states["blocked"]
+        states[factor] = state
+    for form in ("blocked", "right_looking"):
+        check_same_learning(learner, states["xla"], states[form])
+
+
+def check_same_learning(learner, a, b):
+    """Two learners' states after the same iterations: the same dictionary, ``P P^T`` and
+    preferences (through ``learner``'s), up to rounding."""
     assert int(a.dictionary.count) == int(b.dictionary.count) > 20
     np.testing.assert_allclose(b.dictionary.chol, a.dictionary.chol, rtol=0, atol=1e-10)
     np.testing.assert_allclose(b.gram, a.gram, rtol=0, atol=1e-9 * float(jnp.abs(a.gram).max()))
