@@ -23,9 +23,9 @@ XLA's one call (LAPACK ``potrf``, cuSOLVER on a GPU), a blocked left-looking fac
 (``"blocked"``) whose ``C^3 / 3`` FLOPs are matmuls but for the ``block x block`` diagonal
 factors and the panel solves against them, or a right-looking one (``"right_looking"``,
 :func:`right_looking_cholesky_by_products`) whose panels are products with the diagonal blocks'
-inverses, so that only the diagonal blocks are not matmuls. Why: with seeds vmapped, XLA factors a batch of large matrices, and
-a batched factorisation routine is built for small ones; the blocked form makes the batch a
-batched matmul. ``"xla"`` stays the default until a GPU says otherwise.
+inverses, so that only the diagonal blocks are not matmuls. Why: with seeds vmapped, XLA
+factors a batch of large matrices, and a batched factorisation routine is built for small ones;
+the blocked forms make the batch a batched matmul. ``"xla"`` stays the default until a GPU says otherwise.
 
 :func:`lower_inverse` forms ``L^-1`` itself (recursive halving, nearly all matmuls), so that the
 many solves of one float64 update against one factor become products with it

@@ -87,7 +87,7 @@ FUSED_MAX_BLOCK_A = 128  # actions per program: all of them up to 128 (power of 
 #: the TF32x3 form's states per program and Triton launch settings where the action tile is at
 #: most 64 wide: a sweep of tiles (32-256 states x 32-128 points), warps (4, 8) and stages (1-4)
 #: at N = 1e6, |A| = 41, M = 2e4 on an H200 (docs/performance.md, "Tuning the fused kernel")
-#: gave 71.7 ms at 128 states x 64 points, 4 warps, 1 stage, against 91.9 ms at Triton's default
+#: gave 71.6 ms at 128 states x 64 points, 4 warps, 1 stage, against 91.9 ms at Triton's default
 #: launch of 64 x 64; with 128-action tiles (the hand) the 128 x 128 accumulator would not fit
 #: in registers beside the rest, so those keep 64 states and the defaults
 FUSED_TF32X3_BLOCK_N, FUSED_TF32X3_LAUNCH = 128, (4, 1)
@@ -153,8 +153,8 @@ def preferences_fused(states, d: Dictionary, w: ActionWeights, params, blocks=No
     the XLA form in interpret mode). Memory: the inputs and the ``(N, |A|)`` output only.
     ``interpret=None`` runs the kernel compiled on a GPU and interpreted (slowly, for checking)
     elsewhere. ``blocks``: (states, dictionary points, actions) per program and step (None:
-    :func:`fused_blocks`); ``num_warps``, ``num_stages``: Triton's launch settings (None with
-    ``blocks`` None: :func:`fused_launch`; None with ``blocks`` given: Triton's defaults; no
+    :func:`fused_blocks`); ``num_warps``, ``num_stages``: Triton's launch settings (each None
+    with ``blocks`` None: :func:`fused_launch`'s; None with ``blocks`` given: Triton's default; no
     effect when interpreted).
     """
     from jax.experimental import pallas as pl
@@ -169,10 +169,11 @@ def preferences_fused(states, d: Dictionary, w: ActionWeights, params, blocks=No
     dot_precision = HIGHEST if interpret else FUSED_PRECISIONS[precision]
     n, ds = states.shape
     c, a = w.weights.shape[1], w.weights.shape[0]
-    if blocks is None:
+    if blocks is None:  # the default tiles, and each unset launch setting the one tuned for them
         blocks = fused_blocks(a, precision)
-        if num_warps is None and num_stages is None:
-            num_warps, num_stages = fused_launch(a, precision)
+        tuned_warps, tuned_stages = fused_launch(a, precision)
+        num_warps = tuned_warps if num_warps is None else num_warps
+        num_stages = tuned_stages if num_stages is None else num_stages
     bn, bm, ba = blocks
     dsp = _next_pow2(ds, 16)
     npad, cpad, apad = -n % bn, -c % bm, -a % ba

@@ -1218,7 +1218,8 @@ def prefs_target_lines(prefs: list[dict]) -> list[str]:
     """Per size, among the float32 rows within :data:`PREFS_TARGET_ERR` of float64 (any form but
     the direct baseline): the row nearest its own floor with calls queued (each row's floor is
     that of its own matmul precision), its multiple of that floor from the host and queued,
-    whether that is within the target's 2x, and the fastest such row if it is another."""
+    whether the target's 2x holds from the host (for any such row) or only queued, the row
+    nearest its floor from the host if it is another, and the fastest such row if another."""
     lines = []
     for size in dict.fromkeys(r["size"] for r in prefs):
         ok = [r for r in prefs if r["size"] == size and r["dtype"] == "float32"
@@ -1227,12 +1228,16 @@ def prefs_target_lines(prefs: list[dict]) -> list[str]:
             lines.append(f"{size}: no float32 row within {PREFS_TARGET_ERR:.0e} of float64")
             continue
         best = min(ok, key=lambda r: r["seconds_queued"] / r["floor_s"])
+        host = min(ok, key=lambda r: r["seconds"] / r["floor_s"])
         x, xq = best["seconds"] / best["floor_s"], best["seconds_queued"] / best["floor_s"]
-        verdict = ("within 2x" if x <= 2 else "within 2x queued only" if xq <= 2
+        xh = host["seconds"] / host["floor_s"]
+        verdict = ("within 2x" if xh <= 2 else "within 2x queued only" if xq <= 2
                    else "not within 2x")
         line = (f"{size}: nearest its floor {best['form']} {best['precision']} "
                 f"{best['seconds_queued'] * 1e3:.2f} ms queued, {x:.2f}x the floor from the host, "
                 f"{xq:.2f}x queued: {verdict}")
+        if host is not best:
+            line += f" (from the host: {host['form']} {host['precision']} {xh:.2f}x)"
         fastest = min(ok, key=lambda r: r["seconds_queued"])
         if fastest is not best:
             line += (f" (fastest: {fastest['form']} {fastest['precision']} "

@@ -47,6 +47,8 @@ from kdpp_jax.train import device_description  # noqa: E402
 #: (name, order C, batch): the hand's bench system, one arm seed's, ten arm seeds vmapped
 SIZES = {"hand": (4096, 1), "arm": (2048, 1), "arm-seeds": (2048, 10)}
 QUICK_SIZES = {"small": (192, 1), "small-seeds": (192, 3)}
+#: the smallest block size taken: the Python loop over blocks is unrolled into the program
+MIN_BLOCK = 16
 
 
 def system(c: int, seed: int = 0) -> np.ndarray:
@@ -95,7 +97,8 @@ def run(sizes: dict, blocks=(256, 512), repeats: int = 10, log=print) -> list[di
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--sizes", help=f"comma-separated names of {tuple(SIZES)} (default: all)")
+    p.add_argument("--sizes", help=f"comma-separated names of {tuple(SIZES)}, with --quick of "
+                   f"{tuple(QUICK_SIZES)} (default: all)")
     p.add_argument("--blocks", default="256,512", help="block sizes of the blocked forms")
     p.add_argument("--json", type=Path, default=ROOT / "runs" / "bench" / "cholesky.json")
     p.add_argument("--quick", action="store_true", help="small sizes (CPU smoke run)")
@@ -109,8 +112,9 @@ def main(argv=None) -> int:
         blocks = tuple(int(b) for b in a.blocks.split(","))
     except ValueError:
         p.error(f"--blocks takes comma-separated integers, got {a.blocks!r}")
-    if min(blocks) < 1:
-        p.error("block sizes must be positive")
+    if min(blocks) < MIN_BLOCK:
+        p.error(f"block sizes must be >= {MIN_BLOCK} (each block is an unrolled step), "
+                f"got {a.blocks!r}")
     if a.quick:
         blocks = tuple(min(b, 64) for b in blocks)
     device = device_description()

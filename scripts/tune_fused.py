@@ -1,4 +1,4 @@
-"""Tile and launch sweep of the fused preferences kernel (``kdpp_jax.preferences.preferences_fused``).
+"""Tile and launch sweep of the fused preferences kernel (``preferences.preferences_fused``).
 
     python scripts/tune_fused.py [--n 1000000] [--actions 41] [--m 20000] [--precision tf32x3]
         [--configs 64x64:4:1,128x64:4:1,...] [--json OUT] [--quick]
@@ -32,7 +32,6 @@ sys.path.insert(0, str(ROOT / "scripts"))
 
 import bench  # noqa: E402
 from kdpp_jax.kernels import KernelParams  # noqa: E402
-from kdpp_jax.train import device_description  # noqa: E402
 from kdpp_jax.preferences import (  # noqa: E402
     FUSED_PRECISIONS,
     action_preferences_streamed,
@@ -41,6 +40,7 @@ from kdpp_jax.preferences import (  # noqa: E402
     fused_launch,
     preferences_fused,
 )
+from kdpp_jax.train import device_description  # noqa: E402
 
 #: the sweep of docs/performance.md ("Tuning the fused kernel"), run at N = 1e6, |A| = 41, M = 2e4
 DEFAULT_CONFIGS = (
@@ -118,6 +118,9 @@ def main(argv=None) -> int:
     p.add_argument("--json", type=Path, default=ROOT / "runs" / "bench" / "tune_fused.json")
     p.add_argument("--quick", action="store_true", help="tiny sizes: checks the machinery only")
     a = p.parse_args(argv)
+    for key in ("n", "actions", "m"):
+        if getattr(a, key) < 1:
+            p.error(f"--{key} must be >= 1, got {getattr(a, key)}")
     if a.quick:
         a.n, a.m = min(a.n, 300), min(a.m, 100)
     try:

@@ -194,9 +194,12 @@ def test_prefs_target_lines_judge_each_accurate_row_against_its_floor():
              row("a", "factored", "bf16x3", 1.3, 1.2, 0.3, 4e-6),  # fastest, 4x its floor
              row("b", "factored", "highest", 3.0, 1.8, 1.0, 4e-7),
              row("c", "factored", "highest", 3.0, 2.9, 1.0, 4e-7),
-             row("d", "factored", "default", 1.0, 1.0, 1.0, 1e-3)]
+             row("d", "factored", "default", 1.0, 1.0, 1.0, 1e-3),
+             row("e", "factored", "highest", 3.0, 1.2, 1.0, 4e-7),  # nearest queued, 3x host
+             row("e", "fused", "tf32x3", 1.9, 1.6, 1.0, 5e-7)]  # 1.9x from the host
     lines = bench.prefs_target_lines(prefs)[1:]
-    assert len(lines) == 4
+    assert len(lines) == 5
+    assert lines[4].endswith(": within 2x (from the host: fused tf32x3 1.90x)")
     assert "fused tf32x3" in lines[0] and "1.50x the floor from the host" in lines[0]
     assert "within 2x (fastest: factored bf16x3 1200.00 ms queued)" in lines[0]
     assert lines[1].endswith("within 2x queued only") and lines[2].endswith("not within 2x")

@@ -130,7 +130,7 @@ def test_fused_kernel_precisions(x64, rng):
                                  interpret=True, precision="tf32x3")
 
 
-def test_fused_tiles_and_launch_settings(x64, rng):
+def test_fused_tiles_and_launch_settings(x64, rng, monkeypatch):
     """The TF32x3 form's wider state tiles and Triton launch apply only where the action tile is
     at most 64 wide; launch settings reach ``pallas_call`` only when compiled, and tiles and
     launch settings never change a result (interpret mode, float32)."""
@@ -153,10 +153,26 @@ def test_fused_tiles_and_launch_settings(x64, rng):
     params = _launch_settings(False, 8, 2)["compiler_params"]
     assert (params.num_warps, params.num_stages) == (8, 2)
 
+    from kdpp_jax import preferences
+
     d, alpha, codes = setup(rng, dtype=jnp.float32)
     codes = np.asarray(codes, np.float32)
     states = rng.uniform(-1, 1, size=(150, 3)).astype(np.float32)  # > one 128-state tile
     p32 = KernelParams(np.float32(1.2), np.float32(3.0))
+
+    # which launch settings reach pallas_call: the tuned ones for the default tiles, each one
+    # the caller sets kept, none added to tiles the caller chose
+    seen = []
+    real = preferences._launch_settings
+    monkeypatch.setattr(preferences, "_launch_settings",
+                        lambda i, w, s: seen.append((w, s)) or real(i, w, s))
+    for kw in [{}, {"num_warps": 8}, {"num_stages": 3}, {"blocks": (32, 64, 16)}]:
+        action_preferences_fused(states, d, alpha, codes, p32, interpret=True,
+                                 precision="tf32x3", **kw)
+    action_preferences_fused(states, d, alpha, codes, p32, interpret=True)  # highest: untuned
+    assert seen == [FUSED_TF32X3_LAUNCH, (8, FUSED_TF32X3_LAUNCH[1]),
+                    (FUSED_TF32X3_LAUNCH[0], 3), (None, None), (None, None)]
+    monkeypatch.setattr(preferences, "_launch_settings", real)
     base = action_preferences_fused(states, d, alpha, codes, p32, interpret=True)
     for blocks, nw, ns in [((128, 32, 16), 4, 1), ((32, 64, 16), 8, None), (None, 2, 3)]:
         out = action_preferences_fused(states, d, alpha, codes, p32, blocks=blocks,
