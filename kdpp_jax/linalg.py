@@ -270,7 +270,8 @@ def cholesky_in_place(matrix, block: int | None = None) -> jax.Array:
     return jax.lax.linalg.cholesky(matrix.T, symmetrize_input=False)
 
 
-def right_looking_cholesky(matrix, block: int) -> jax.Array:
+def right_looking_cholesky(matrix, block: int, by_products: bool = False,
+                           precision=HIGHEST) -> jax.Array:
     """Lower Cholesky factor of a symmetric positive definite ``A (N, N)`` from its lower
     triangle, by blocks of ``block`` columns updated in place: factor the diagonal block (one
     LAPACK call of at most ``block`` rows), solve the panel below it against that factor, and
@@ -279,7 +280,9 @@ def right_looking_cholesky(matrix, block: int) -> jax.Array:
     full precision; the Python loops are unrolled (static slices, ``(N / block)^2 / 2`` strip
     updates). Unlike :func:`blocked_cholesky` (left-looking, its column blocks concatenated at
     the end) it keeps one N x N array: XLA's memory analysis of `arm10`'s DPP iteration without
-    jittered tries on the CPU is 2.08 N^2 with it, 2.63 N^2 with :func:`blocked_cholesky`."""
+    jittered tries on the CPU is 2.08 N^2 with it, 2.63 N^2 with :func:`blocked_cholesky`.
+    ``by_products``: the form of :func:`right_looking_cholesky_by_products` (matmuls at
+    ``precision``)."""
     n = matrix.shape[0]
     a = matrix
     for j in range(0, n, block):
@@ -288,12 +291,20 @@ def right_looking_cholesky(matrix, block: int) -> jax.Array:
         a = a.at[j:e, j:e].set(diag)
         if e == n:
             break
-        panel = jax.lax.linalg.triangular_solve(diag, a[e:, j:e], left_side=False, lower=True,
-                                                transpose_a=True)  # A_ij L_jj^-T
+        if by_products:  # A_ij L_jj^-T as a product with the diagonal block's inverse
+            d_inv = jax.lax.linalg.triangular_solve(diag, jnp.eye(e - j, dtype=a.dtype),
+                                                    left_side=True, lower=True)
+            panel = jnp.matmul(a[e:, j:e], d_inv.T, precision=precision)
+        else:
+            panel = jax.lax.linalg.triangular_solve(diag, a[e:, j:e], left_side=False,
+                                                    lower=True, transpose_a=True)  # A_ij L_jj^-T
         a = a.at[e:, j:e].set(panel)
+        if by_products:  # the whole trailing update in one matmul
+            a = a.at[e:, e:].add(-jnp.matmul(panel, panel.T, precision=precision))
+            continue
         for r in range(e, n, block):
             stop = min(r + block, n)
-            update = jnp.matmul(panel[r - e:stop - e], panel[:stop - e].T, precision=HIGHEST)
+            update = jnp.matmul(panel[r - e:stop - e], panel[:stop - e].T, precision=precision)
             a = a.at[r:stop, e:stop].add(-update)
     return jnp.tril(a)
 
@@ -309,20 +320,7 @@ def right_looking_cholesky_by_products(matrix, block: int, precision=HIGHEST) ->
     solve is built for small matrices); ``scripts/bench_cholesky.py`` times it beside the other
     forms. The explicit diagonal inverses add rounding of the order of those blocks' condition
     numbers (the square roots of the matrix's at most); tested against numpy."""
-    n = matrix.shape[0]
-    a = matrix
-    for j in range(0, n, block):
-        e = min(j + block, n)
-        diag = jax.lax.linalg.cholesky(a[j:e, j:e], symmetrize_input=False)
-        a = a.at[j:e, j:e].set(diag)
-        if e == n:
-            break
-        d_inv = jax.lax.linalg.triangular_solve(diag, jnp.eye(e - j, dtype=a.dtype),
-                                                left_side=True, lower=True)
-        panel = jnp.matmul(a[e:, j:e], d_inv.T, precision=precision)
-        a = a.at[e:, j:e].set(panel)
-        a = a.at[e:, e:].add(-jnp.matmul(panel, panel.T, precision=precision))
-    return jnp.tril(a)
+    return right_looking_cholesky(matrix, block, by_products=True, precision=precision)
 
 
 def cholesky(matrix, precision=HIGHEST, method: str = "xla") -> jax.Array:

@@ -5,9 +5,10 @@
 
 The system KDPP factors every iteration is ``P P^T + sigma^2 I`` over its dictionary slots
 (4096 at the hand's bench size, 2048 for the arm, one per seed when seeds are vmapped). This
-times, on systems of that kind (``P`` from a Gaussian Gram of a random walk, as the learner's),
-each form of ``kdpp_jax.linalg``: XLA's one call (``cholesky``, LAPACK on the CPU, cuSOLVER on a
-GPU, a batched routine under vmap), the left-looking blocked form (``blocked_cholesky``,
+times, on systems of that kind (``P`` from the linalg part's Gaussian Gram of a random walk,
+as the learner's), each form of ``kdpp_jax.linalg``: XLA's one call (``cholesky``, LAPACK on the
+CPU, cuSOLVER on a GPU, a batched routine under vmap), the left-looking blocked form
+(``blocked_cholesky``,
 ``run.cholesky = "blocked"``), the right-looking form with panel solves
 (``right_looking_cholesky``) and the right-looking form whose panels are products with the
 diagonal blocks' inverses (``right_looking_cholesky_by_products``), at each block size. One line
@@ -51,15 +52,13 @@ QUICK_SIZES = {"small": (192, 1), "small-seeds": (192, 3)}
 MIN_BLOCK = 16
 
 
-def system(c: int, seed: int = 0) -> np.ndarray:
-    """``P P^T + 1e-2 I`` with ``P = L^-1 K`` over half as many samples as slots, ``K`` a
-    Gaussian Gram of a random walk (jitter 1e-6): the learner's kind of system."""
-    rng = np.random.default_rng(seed)
-    x = np.cumsum(0.15 * rng.normal(size=(c, 8)), axis=0) / 3
-    sq = np.sum(x * x, 1)
-    k = np.exp(-0.5 * np.maximum(sq[:, None] + sq[None] - 2 * x @ x.T, 0) / 2.0)
-    p = np.linalg.solve(np.linalg.cholesky(k + 1e-6 * np.eye(c)), k[:, : c // 2])
-    return p @ p.T + 1e-2 * np.eye(c)
+def systems(c: int, batch: int) -> np.ndarray:
+    """``batch`` systems ``P P^T + 1e-2 I``, ``P = L^-1 K_MN`` over half as many samples as
+    slots, from :func:`bench.linalg_problem` (the linalg part's Gaussian Gram of a random walk,
+    jitter 1e-6): the learner's kind of system."""
+    chols, rhs = bench.linalg_problem(c, c // 2, batch)
+    p = np.stack([np.linalg.solve(chols[i], rhs[i]) for i in range(batch)])
+    return np.einsum("bij,bkj->bik", p, p) + 1e-2 * np.eye(c)
 
 
 def forms(blocks) -> dict:
@@ -75,7 +74,7 @@ def forms(blocks) -> dict:
 def run(sizes: dict, blocks=(256, 512), repeats: int = 10, log=print) -> list[dict]:
     rows = []
     for name, (c, batch) in sizes.items():
-        a = np.stack([system(c, seed) for seed in range(batch)])
+        a = systems(c, batch)
         ref = np.stack([np.linalg.cholesky(m) for m in a])
         x = jnp.asarray(a if batch > 1 else a[0])
         for form, f in forms(blocks).items():

@@ -85,8 +85,8 @@ def sweep(n: int, actions: int, m: int, precision: str, configs, ds: int = 24, d
     ref = np.asarray(jax.jit(lambda s: action_preferences_streamed(
         s, d, alpha, codes, params, min(check, 2048), jax.lax.Precision.HIGHEST))(states[:check]))
     w = jax.jit(lambda: action_weights(d, alpha, codes, params))()
-    ba = fused_blocks(actions, precision)[2]
-    default = Config((*fused_blocks(actions, precision)[:2], *fused_launch(actions, precision)))
+    bn0, bm0, ba = fused_blocks(actions, precision)
+    default = Config((bn0, bm0, *fused_launch(actions, precision)))
     rows = []
     for cfg in [default] + [c for c in configs if c != default]:
         bn, bm, nw, ns = cfg
