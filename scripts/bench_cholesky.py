@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -71,7 +72,10 @@ def forms(blocks) -> dict:
     return out
 
 
-def run(sizes: dict, blocks=(256, 512), repeats: int = 10, log=print) -> list[dict]:
+def run(sizes: dict, blocks=(256, 512), repeats: int = 10, log=print,
+        on_row=lambda rows: None) -> list[dict]:
+    """Every form at every size; ``on_row(rows)`` after each row (the rows so far), so that a
+    run cut by a time limit keeps what it measured."""
     rows = []
     for name, (c, batch) in sizes.items():
         a = systems(c, batch)
@@ -89,6 +93,7 @@ def run(sizes: dict, blocks=(256, 512), repeats: int = 10, log=print) -> list[di
             rows.append(dict(size=name, c=c, batch=batch, form=form, seconds=t,
                              seconds_queued=tq, first_call_s=first, rel_err_vs_numpy=err,
                              tflops_queued=rate))
+            on_row(rows)
             log(f"  {name:11s} C {c:5d} x {batch:2d}  {form:26s} {t * 1e3:9.3f} ms  queued "
                 f"{tq * 1e3:9.3f} ms  err {err:.1e}  {rate:6.2f} TFLOP/s")
     return rows
@@ -118,10 +123,16 @@ def main(argv=None) -> int:
         blocks = tuple(min(b, 64) for b in blocks)
     device = device_description()
     print(f"# Cholesky forms on {device}, float64", flush=True)
-    rows = run({n: table[n] for n in names}, blocks, repeats=3 if a.quick else 10,
-               log=lambda s: print(s, flush=True))
     a.json.parent.mkdir(parents=True, exist_ok=True)
-    a.json.write_text(json.dumps(dict(device=device, rows=rows), indent=1))
+
+    def write(rows, partial=True):  # whole after every row: a file that is there is whole
+        tmp = a.json.with_name(a.json.name + ".tmp")
+        tmp.write_text(json.dumps(dict(device=device, rows=rows, partial=partial), indent=1))
+        os.replace(tmp, a.json)
+
+    rows = run({n: table[n] for n in names}, blocks, repeats=3 if a.quick else 10,
+               log=lambda s: print(s, flush=True), on_row=write)
+    write(rows, partial=False)
     print(f"wrote {a.json}")
     return 0
 

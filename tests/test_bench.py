@@ -428,14 +428,17 @@ def test_cholesky_bench_forms_agree_with_numpy(tmp_path):
 
     import bench_cholesky as bc
 
+    seen = []
     rows = bc.run({"one": (80, 1), "three": (80, 3)}, blocks=(32, 128), repeats=1,
-                  log=lambda s: None)
+                  log=lambda s: None, on_row=lambda rs: seen.append(len(rs)))
+    assert seen == list(range(1, 9))  # each row reported as it lands (a cut run keeps them)
     forms = {r["form"] for r in rows}
     assert forms == {"xla", "left-looking 32", "right-looking, solves 32",
                      "right-looking, products 32"}  # 128 >= C: one call, not timed again
     assert len(rows) == 8 and all(r["rel_err_vs_numpy"] < 1e-12 for r in rows)
     out = tmp_path / "c.json"
     assert bc.main(["--quick", "--sizes", "small", "--json", str(out)]) == 0
-    assert {r["size"] for r in json.loads(out.read_text())["rows"]} == {"small"}
+    saved = json.loads(out.read_text())
+    assert {r["size"] for r in saved["rows"]} == {"small"} and saved["partial"] is False
     with pytest.raises(SystemExit):
         bc.main(["--quick", "--sizes", "huge"])
