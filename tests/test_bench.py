@@ -442,3 +442,70 @@ def test_cholesky_bench_forms_agree_with_numpy(tmp_path):
     assert {r["size"] for r in saved["rows"]} == {"small"} and saved["partial"] is False
     with pytest.raises(SystemExit):
         bc.main(["--quick", "--sizes", "huge"])
+
+
+def test_profile_reads_instructions_and_stacks_from_hlo_text():
+    """profile_iteration's HLO parsing: tuple shapes and opcodes, the stack-frame tables (each
+    parent named one past its id), the older one-line source metadata, container opcodes."""
+    import profile_iteration as pi
+
+    text = "\n".join([
+        "HloModule m", "", "FileNames", '1 "/x/kdpp_jax/gram.py"', '2 "/x/kdpp_jax/learner.py"', "",
+        "FunctionNames", '1 "fn"', '2 "Learner._iteration"', "",
+        "FileLocations", "1 {file_name_id=1 function_name_id=1 line=117 end_line=117}",
+        "2 {file_name_id=2 function_name_id=2 line=597 end_line=597}", "",
+        "StackFrames", "1 {file_location_id=2 parent_frame_id=0}",
+        "2 {file_location_id=1 parent_frame_id=2}", "",
+        "ENTRY %main {",
+        '  %dot.1 = f64[256,128]{1,0} dot(%a, %b), metadata={op_name="jit(f)/dot_general" '
+        'stack_frame_id=2}',
+        "  %while.3 = (s32[], f64[4]{0}) while(%t), condition=%c, body=%b",
+        '  ROOT %add.2 = f64[4]{0} add(%x, %y), metadata={op_name="jit(f)/add" '
+        'source_file="/x/kdpp_jax/kernels.py" source_line=105}', "}"])
+    ins = pi.hlo_instructions(text)
+    assert ins["dot.1"]["shape"] == "f64[256,128]{1,0}" and ins["dot.1"]["opcode"] == "dot"
+    assert ins["dot.1"]["stack"] == [("gram.py", 117, "fn"), ("learner.py", 597,
+                                                              "Learner._iteration")]
+    assert ins["while.3"]["shape"] == "(s32[], f64[4]{0})" and ins["while.3"]["opcode"] == "while"
+    assert ins["add.2"]["stack"] == [("kernels.py", 105, "")] and ins["add.2"]["opcode"] == "add"
+    events = [{"ph": "M", "name": "process_name", "pid": 1, "args": {"name": "/host:CPU"}}] + [
+        {"ph": "X", "pid": 1, "name": n, "dur": d} for n, d in
+        [("dot.1", 5.0), ("dot.1", 3.0), ("while.3", 100.0), ("end: dot.1", 1.0), ("add.2", 2.0)]]
+    kernels = pi.device_events(events, ins)  # the while's thunk holds its body's: left out
+    assert sorted(kernels) == [("add.2", "add.2", 2.0), ("dot.1", "dot.1", 3.0),
+                               ("dot.1", "dot.1", 5.0)]
+    rows = pi.kernel_table(kernels, ins)
+    assert rows[0]["hlo"] == "dot.1" and rows[0]["calls"] == 2 and rows[0]["seconds"] == 8e-6
+    assert rows[0]["source"] == "gram.py:117 fn"
+    assert rows[0]["phase"] == "learner.py:597 Learner._iteration" and rows[1]["phase"] == ""
+    assert pi.summed_by(rows, "phase")[0] == dict(where="learner.py:597 Learner._iteration",
+                                                  seconds=8e-6, calls=2)
+    gpu = [{"ph": "M", "name": "process_name", "pid": 2, "args": {"name": "/device:GPU:0"}},
+           {"ph": "X", "pid": 2, "name": "sm90_gemm", "dur": 7.0, "args": {"hlo_op": "dot.1"}}]
+    assert pi.device_events(events + gpu, ins) == [("sm90_gemm", "dot.1", 7.0)]  # GPU first
+
+
+def test_profile_iteration_attributes_an_iteration_to_the_library(x64, tmp_path):
+    """One traced iteration of a small arm run: every kernel's time is summed once, most of it
+    is attributed to the library's lines, the regression line of the iteration is among the
+    phases; the CLI writes its JSON and refuses bad counts."""
+    import json
+
+    import profile_iteration as pi
+
+    small = ["kdpp.num_trajectories=4", "kdpp.steps_per_trajectory=10",
+             "kdpp.dictionary_capacity=256"]
+    p = pi.profile(ROOT / "configs" / "arm4.toml", seeds=1, warmup=1, overrides=small)
+    assert p["kernel_count"] > 100 and p["busy_seconds"] > 0
+    assert p["busy_seconds"] == pytest.approx(sum(r["seconds"] for r in p["kernels"]))
+    assert not any(r["hlo"].startswith("while") for r in p["kernels"])
+    attributed = sum(r["seconds"] for r in p["sources"] if r["where"])
+    assert attributed > 0.5 * p["busy_seconds"]
+    phases = {pi.code_at(r["where"]): r["seconds"] for r in p["phases"] if r["where"]}
+    assert any("regression_on_block" in code and t > 0 for code, t in phases.items())
+    out = tmp_path / "p.json"
+    assert pi.main([str(ROOT / "configs" / "arm4.toml"), "--warmup", "1", "--top", "3",
+                    "--json", str(out)] + [a for s in small for a in ("--set", s)]) == 0
+    assert json.loads(out.read_text())["seeds"] == 1
+    with pytest.raises(SystemExit):
+        pi.main([str(ROOT / "configs" / "arm4.toml"), "--seeds", "0"])
