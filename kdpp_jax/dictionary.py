@@ -34,7 +34,7 @@ from jax.scipy.linalg import solve_triangular
 
 from kdpp_jax.blocks import on_leading_block
 from kdpp_jax.kernels import HIGHEST, KernelParams, product_gram
-from kdpp_jax.linalg import lower_solve
+from kdpp_jax.linalg import inverse_solve, lower_solve
 
 
 class Dictionary(NamedTuple):
@@ -322,7 +322,7 @@ def grow_dictionary(
         dk = leading_slots(d, k)
         kernel = dictionary_kernel(dk, s, a, params, precision).T
         p = (lower_solve(dk.chol, kernel, precision, solve) if inv is None
-             else jnp.matmul(inv[:k, :k], kernel, precision=precision))
+             else inverse_solve(inv[:k, :k], kernel, precision))
         return jnp.pad(p, ((0, c - k), (0, 0)))
 
     sizes = (c,) if block_sizes is None else tuple(block_sizes)

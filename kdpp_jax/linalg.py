@@ -186,10 +186,50 @@ def lower_inverse_by_solve(chol, precision=HIGHEST, method: str = "xla") -> jax.
     return lower_solve(chol, jnp.eye(chol.shape[0], dtype=chol.dtype), precision, method)
 
 
-def inverse_solve(inv, rhs, precision=HIGHEST, transpose: bool = False) -> jax.Array:
+#: row blocks of :func:`lower_triangular_product` where :func:`inverse_solve` is not told: 4 on
+#: the CPU (10 of 16 block products, (4 + 1) / 8 of the FLOPs; measured on a 2-core AMD EPYC,
+#: float64, C = 1536, n = 1000: 67.6 against 42.6 ms, and 78.8 against 55.4 ms transposed; 2
+#: blocks gave 56.6, 8 gave 48.8), 1 (one matmul) elsewhere until measured on a GPU, where
+#: smaller products run further from the matmul rate
+INVERSE_PARTS = {"cpu": 4}
+
+
+def inverse_parts() -> int:
+    """:data:`INVERSE_PARTS` for the default backend (1 where it names none)."""
+    return INVERSE_PARTS.get(jax.default_backend(), 1)
+
+
+def lower_triangular_product(lower, rhs, precision=HIGHEST, parts: int = 4,
+                             transpose: bool = False) -> jax.Array:
+    """``T B`` (``T^T B`` with ``transpose``) for a lower-triangular ``T (C, C)`` and ``B (C, n)``,
+    in ``parts`` row blocks of the result, each a product with only the columns of ``T`` (rows,
+    transposed) where its block is not zero: ``(parts + 1) / (2 parts)`` of one full product's
+    FLOPs and of its reads of ``T``. The entries skipped are ``T``'s zeros, so it is the full
+    product up to the rounding of sums in another order (tested). ``parts = 1``: one matmul."""
+    c = lower.shape[0]
+    if parts < 1:
+        raise ValueError(f"parts must be >= 1, got {parts}")
+    if parts == 1 or c < 2 * parts:
+        return jnp.matmul(lower.T if transpose else lower, rhs, precision=precision)
+    step = -(-c // parts)
+    edges = [(s, min(s + step, c)) for s in range(0, c, step)]
+    if transpose:  # row block [s, e) of T^T is T[s:, s:e]^T: T's rows from s on
+        blocks = [jnp.matmul(lower[s:, s:e].T, rhs[s:], precision=precision) for s, e in edges]
+    else:  # row block [s, e) of T is zero past column e
+        blocks = [jnp.matmul(lower[s:e, :e], rhs[:e], precision=precision) for s, e in edges]
+    return jnp.concatenate(blocks, axis=0)
+
+
+def inverse_solve(inv, rhs, precision=HIGHEST, transpose: bool = False,
+                  parts: int | None = None) -> jax.Array:
     """``L^-1 B`` (``L^-T B`` with ``transpose``) as a product with ``inv = L^-1``
-    (:func:`lower_inverse`), ``B (C, n)`` or ``(C,)``."""
-    return jnp.matmul(inv.T if transpose else inv, rhs, precision=precision)
+    (:func:`lower_inverse`), ``B (C, n)`` or ``(C,)``. A matrix ``B`` is multiplied by
+    :func:`lower_triangular_product` in ``parts`` row blocks (None: :func:`inverse_parts`, the
+    backend's), skipping the inverse's zero blocks; a vector by one matrix-vector product."""
+    if rhs.ndim == 1:
+        return jnp.matmul(inv.T if transpose else inv, rhs, precision=precision)
+    return lower_triangular_product(inv, rhs, precision,
+                                    inverse_parts() if parts is None else parts, transpose)
 
 
 def factor_solve(chol, rhs, precision=HIGHEST, method: str = "xla", transpose: bool = False,

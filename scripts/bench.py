@@ -670,7 +670,8 @@ def bench_linalg(quick: bool, names=None) -> list[dict]:
     from jax.scipy.linalg import solve_triangular
 
     from kdpp_jax.kernels import FLOAT32_ALGORITHMS
-    from kdpp_jax.linalg import SOLVE_BLOCK, blocked_cholesky, blocked_lower_solve
+    from kdpp_jax.linalg import (SOLVE_BLOCK, blocked_cholesky, blocked_lower_solve,
+                                 lower_triangular_product)
 
     rows = part_rows()
     variants = [("float64", "highest"), ("float32", "highest")] + [
@@ -684,15 +685,23 @@ def bench_linalg(quick: bool, names=None) -> list[dict]:
         g64 = np.einsum("bij,bkj->bik", p64, p64)
         a64 = g64 + 1e-4 * np.eye(c)
         l64 = np.linalg.cholesky(a64)
+        inv64 = np.stack([np.tril(np.linalg.inv(m)) for m in chol64])  # run.gram_inverse's
         for dtype, prec in variants:
             dt = jnp.dtype(dtype)
             pr = precision_of(prec)
-            chol, rhs, p, a = (jnp.asarray(v, dt) for v in (chol64, rhs64, p64, a64))
+            chol, rhs, p, a, inv = (jnp.asarray(v, dt) for v in (chol64, rhs64, p64, a64, inv64))
             ops = {f"blocked solve, {k} rows" if k != SOLVE_BLOCK else "blocked solve": (
                 jax.vmap(lambda l, b, k=k: blocked_lower_solve(l, b, pr, block=k)), (chol, rhs),
                 c * c * n, p64) for k in (SOLVE_BLOCK, SOLVE_BLOCK // 2)}
             ops["P P^T"] = (jax.vmap(lambda x: jnp.matmul(x, x.T, precision=pr)), (p,),
                             2 * c * c * n, g64)
+            # L^-1 K_MN as the product with the kept inverse (run.gram_inverse): one matmul, and
+            # in 4 row blocks that skip the triangle's zeros (kdpp_jax.linalg.INVERSE_PARTS);
+            # both counted at the full product's FLOPs, so their rates compare as times do
+            for parts in (1, 4):
+                ops["inverse product" + (f", {parts} parts" if parts > 1 else "")] = (
+                    jax.vmap(lambda t, b, parts=parts: lower_triangular_product(t, b, pr, parts)),
+                    (inv, rhs), 2 * c * c * n, p64)
             ops["blocked cholesky"] = (jax.vmap(lambda x: blocked_cholesky(x, pr)), (a,),
                                        c ** 3 / 3, l64)
             if prec == "highest":  # the ops without a precision argument, once per dtype

@@ -244,13 +244,17 @@ def test_linalg_bench_rows(x64):
     rows = bench.bench_linalg(quick=True)
     ops = {(r["size"], r["op"], r["dtype"]) for r in rows}
     for size, *_ in bench.QUICK_LINALG_SIZES:
-        for op in ("blocked solve", "P P^T", "triangular solve", "cholesky"):
+        for op in ("blocked solve", "P P^T", "triangular solve", "cholesky", "inverse product",
+                   "inverse product, 4 parts"):
             assert {(size, op, "float32"), (size, op, "float64")} <= ops
     assert all(r["seconds"] > 0 and r["tflops"] > 0 for r in rows)
     f32 = {(r["size"], r["op"]): r["rel_err_vs_float64"] for r in rows if r["dtype"] == "float32"}
     for size, *_ in bench.QUICK_LINALG_SIZES:
         assert 0 < f32[size, "P P^T"] < 1e-5
         assert 0 < f32[size, "blocked solve"] < 10 * f32[size, "triangular solve"]
+        # the block form skips only zeros: its float32 error is the one product's
+        one, four = f32[size, "inverse product"], f32[size, "inverse product, 4 parts"]
+        assert 0 < four < 2 * one and 0 < one < 2 * four
 
 
 def test_klspi_bench_rows(x64):

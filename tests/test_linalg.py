@@ -83,6 +83,44 @@ def test_factor_inverse_solves_match_float64_reference(x64, rng, method, leaf):
             np.testing.assert_allclose(got, ref, rtol=1e-11, atol=1e-12)
 
 
+@pytest.mark.parametrize("c, parts", [(70, 1), (70, 2), (70, 4), (70, 3), (70, 8), (70, 40),
+                                      (5, 4)])
+def test_lower_triangular_product_is_the_full_product(x64, rng, c, parts):
+    """``lower_triangular_product`` in row blocks (that divide C or not; more blocks than C / 2
+    rows take one matmul) is the full product with the lower-triangular matrix, plain and
+    transposed, to rounding; ``inverse_solve`` passes ``parts`` on and multiplies vectors
+    whole; bad counts are refused."""
+    from kdpp_jax.linalg import inverse_solve, lower_triangular_product
+
+    t, b = np.tril(rng.normal(size=(c, c))), rng.normal(size=(c, 9))
+    for transpose in (False, True):
+        ref = (t.T if transpose else t) @ b
+        got = lower_triangular_product(jnp.asarray(t), jnp.asarray(b), HIGHEST, parts, transpose)
+        np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12)
+        got = inverse_solve(jnp.asarray(t), jnp.asarray(b), HIGHEST, transpose, parts)
+        np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(inverse_solve(jnp.asarray(t), jnp.asarray(b[:, 0]), HIGHEST,
+                                                 transpose, parts), ref[:, 0], rtol=1e-12)
+    with pytest.raises(ValueError, match="parts"):
+        lower_triangular_product(jnp.asarray(t), jnp.asarray(b), HIGHEST, 0)
+
+
+def test_lower_triangular_product_skips_the_zero_blocks(monkeypatch):
+    """In 4 row blocks of a 64 x 64 triangle the products read 16, 32, 48 and 64 of its columns:
+    10 of 16 blocks' FLOPs (what makes it faster than one full product)."""
+    from kdpp_jax import linalg
+
+    shapes = []
+    real = jnp.matmul
+    monkeypatch.setattr(linalg.jnp, "matmul", lambda a, b, **k: shapes.append(a.shape) or real(
+        a, b, **k))
+    linalg.lower_triangular_product(jnp.eye(64), jnp.ones((64, 3)), HIGHEST, 4)
+    assert shapes == [(16, 16), (16, 32), (16, 48), (16, 64)]
+    shapes.clear()
+    linalg.lower_triangular_product(jnp.eye(64), jnp.ones((64, 3)), HIGHEST, 4, transpose=True)
+    assert shapes == [(16, 64), (16, 48), (16, 32), (16, 16)]
+
+
 def padded_factor(rng, c, count):
     """A lower factor of ``count`` rows padded with the identity to ``C``, as the dictionary's."""
     chol = np.eye(c)
