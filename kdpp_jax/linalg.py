@@ -187,10 +187,10 @@ def lower_inverse_by_solve(chol, precision=HIGHEST, method: str = "xla") -> jax.
 
 
 #: row blocks of :func:`lower_triangular_product` where :func:`inverse_solve` is not told: 4 on
-#: the CPU (10 of 16 block products, (4 + 1) / 8 of the FLOPs; measured on a 2-core AMD EPYC,
-#: float64, C = 1536, n = 1000: 67.6 against 42.6 ms, and 78.8 against 55.4 ms transposed; 2
-#: blocks gave 56.6, 8 gave 48.8), 1 (one matmul) elsewhere until measured on a GPU, where
-#: smaller products run further from the matmul rate
+#: the CPU (10 of 16 block products, (4 + 1) / 8 of the FLOPs; on a 2-core AMD EPYC, float64,
+#: C = 2048, n = 1000, ``bench.py --parts linalg --sizes "arm 1 seed"``: 85.5 ms in 4 blocks
+#: against 121.6 ms for one product), 1 (one matmul) elsewhere until measured on a GPU, where
+#: smaller products run further from the matmul rate. Chosen by ``jax.default_backend()``
 INVERSE_PARTS = {"cpu": 4}
 
 
@@ -202,10 +202,12 @@ def inverse_parts() -> int:
 def lower_triangular_product(lower, rhs, precision=HIGHEST, parts: int = 4,
                              transpose: bool = False) -> jax.Array:
     """``T B`` (``T^T B`` with ``transpose``) for a lower-triangular ``T (C, C)`` and ``B (C, n)``,
-    in ``parts`` row blocks of the result, each a product with only the columns of ``T`` (rows,
-    transposed) where its block is not zero: ``(parts + 1) / (2 parts)`` of one full product's
-    FLOPs and of its reads of ``T``. The entries skipped are ``T``'s zeros, so it is the full
-    product up to the rounding of sums in another order (tested). ``parts = 1``: one matmul."""
+    in row blocks of ``ceil(C / parts)`` rows of the result (``parts`` of them where that step
+    divides C evenly enough, else fewer), each a product with only the columns of ``T`` (rows,
+    transposed) where its block is not zero: about ``(parts + 1) / (2 parts)`` of one full
+    product's FLOPs and of its reads of ``T``. The entries skipped are ``T``'s zeros, so it is the
+    full product up to the rounding of sums in another order (tested). ``parts = 1``: one
+    matmul."""
     c = lower.shape[0]
     if parts < 1:
         raise ValueError(f"parts must be >= 1, got {parts}")

@@ -67,8 +67,10 @@ def _shape_and_opcode(rest: str) -> tuple[str, str]:
 def _stack_frames(lines: list[str]):
     """``frame id -> [(file, line, function), ...]``, innermost first, from the tables that
     newer XLA writes at the top of a module's text (an instruction's metadata then names its
-    ``stack_frame_id``). A frame's ``parent_frame_id`` counts from 1 past the frame it names
-    (checked against the call chains of this library's programs)."""
+    ``stack_frame_id``). The printer of jaxlib 0.10-0.11 writes each ``parent_frame_id`` one
+    past the frame it names, a root's as its own id's ``1`` past nothing (checked against the
+    call chains of this library's programs); a text with a ``parent_frame_id=0`` is read as the
+    other convention, ids as written and 0 for none."""
     tables, current = {name: {} for name in _TABLES}, None
     for line in lines:
         if line in _TABLES:
@@ -85,11 +87,13 @@ def _stack_frames(lines: list[str]):
         m = re.match(r"\{file_name_id=(\d+) function_name_id=(\d+) line=(\d+)", v)
         if m:
             locs[k] = (files.get(int(m[1]), "?"), int(m[3]), funcs.get(int(m[2]), "?"))
-    frames = {}
+    parsed = {}
     for k, v in tables["StackFrames"].items():
         m = re.match(r"\{file_location_id=(\d+) parent_frame_id=(\d+)\}", v)
         if m:
-            frames[k] = (int(m[1]), int(m[2]) - 1)
+            parsed[k] = (int(m[1]), int(m[2]))
+    shift = 0 if any(parent == 0 for _, parent in parsed.values()) else 1
+    frames = {k: (loc, parent - shift) for k, (loc, parent) in parsed.items()}
 
     def stack(frame: int):
         out, seen = [], set()
@@ -148,15 +152,20 @@ def code_at(where: str) -> str:
 PHASE_FUNCTION = "Learner._iteration"
 
 
-def device_events(events: list[dict], instructions: dict) -> list[tuple[str, str, float]]:
+def device_events(events: list[dict], instructions: dict,
+                  module: str | None = None) -> list[tuple[str, str, float]]:
     """``(kernel name, HLO instruction, microseconds)`` of every kernel in a trace's events: a
-    GPU's (``/device:GPU`` processes; their ``hlo_op`` argument names the instruction) if it has
-    any, else the host's thunks named after an instruction of ``instructions``."""
+    GPU's (``/device:GPU`` processes; their ``hlo_op`` argument names the instruction; with
+    ``module``, only those whose ``hlo_module`` argument is that program's, where the events
+    carry one) if it has any, else the host's thunks named after an instruction of
+    ``instructions``."""
     pids = {e["pid"]: e.get("args", {}).get("name", "") for e in events
             if e.get("ph") == "M" and e.get("name") == "process_name"}
     timed = [e for e in events if e.get("ph") == "X" and "dur" in e]
     gpu = [e for e in timed if "/device:GPU" in pids.get(e.get("pid"), "")]
     if gpu:
+        if module and any("hlo_module" in (e.get("args") or {}) for e in gpu):
+            gpu = [e for e in gpu if (e.get("args") or {}).get("hlo_module") == module]
         return [(e["name"], (e.get("args") or {}).get("hlo_op", ""), float(e["dur"])) for e in gpu]
     return [(e["name"], e["name"], float(e["dur"])) for e in timed
             if e["name"] in instructions and instructions[e["name"]]["opcode"] not in CONTAINERS]
@@ -233,17 +242,20 @@ def profile(config: str, seeds: int = 1, warmup: int = 3, overrides=(),
     for t in range(warmup):
         state, metrics = step(state, keys_at(t))
         jax.block_until_ready(metrics)
-    instructions = hlo_instructions(step.lower(state, keys_at(warmup)).compile().as_text())
+    key = jax.block_until_ready(keys_at(warmup))  # made before the trace: not in its kernels
+    text = step.lower(state, key).compile().as_text()
+    instructions = hlo_instructions(text)
+    module = re.match(r"HloModule ([\w.\-]+)", text)
     with tempfile.TemporaryDirectory() as d:
         t0 = time.perf_counter()
         with jax.profiler.trace(d, create_perfetto_trace=True):
-            _, metrics = step(state, keys_at(warmup))
+            _, metrics = step(state, key)
             jax.block_until_ready(metrics)
         host = time.perf_counter() - t0
-        kernels = device_events(trace_events(d), instructions)
+        kernels = device_events(trace_events(d), instructions, module and module.group(1))
     rows = kernel_table(kernels, instructions, phase_function)
-    return dict(phase_function=phase_function, device=device_description(), config=str(config), seeds=seeds, warmup=warmup,
-                overrides=list(overrides), host_seconds_traced=host,
+    return dict(phase_function=phase_function, device=device_description(), config=str(config),
+                seeds=seeds, warmup=warmup, overrides=list(overrides), host_seconds_traced=host,
                 busy_seconds=sum(r["seconds"] for r in rows), kernel_count=len(kernels),
                 dictionary_size=np.asarray(metrics["dictionary_size"]).ravel().tolist(),
                 samples=np.asarray(metrics["samples"]).ravel().tolist(),

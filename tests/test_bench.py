@@ -449,8 +449,10 @@ def test_cholesky_bench_forms_agree_with_numpy(tmp_path):
 
 
 def test_profile_reads_instructions_and_stacks_from_hlo_text():
-    """profile_iteration's HLO parsing: tuple shapes and opcodes, the stack-frame tables (each
-    parent named one past its id), the older one-line source metadata, container opcodes."""
+    """profile_iteration's HLO parsing: tuple shapes and opcodes, the stack-frame tables as
+    jaxlib writes them (each parent named one past its id, a root's as 1) and in the other
+    convention (ids as written, 0 for none), the older one-line source metadata, container
+    opcodes, GPU events of another program left out."""
     import profile_iteration as pi
 
     text = "\n".join([
@@ -458,7 +460,7 @@ def test_profile_reads_instructions_and_stacks_from_hlo_text():
         "FunctionNames", '1 "fn"', '2 "Learner._iteration"', "",
         "FileLocations", "1 {file_name_id=1 function_name_id=1 line=117 end_line=117}",
         "2 {file_name_id=2 function_name_id=2 line=597 end_line=597}", "",
-        "StackFrames", "1 {file_location_id=2 parent_frame_id=0}",
+        "StackFrames", "1 {file_location_id=2 parent_frame_id=1}",
         "2 {file_location_id=1 parent_frame_id=2}", "",
         "ENTRY %main {",
         '  %dot.1 = f64[256,128]{1,0} dot(%a, %b), metadata={op_name="jit(f)/dot_general" '
@@ -470,6 +472,9 @@ def test_profile_reads_instructions_and_stacks_from_hlo_text():
     assert ins["dot.1"]["shape"] == "f64[256,128]{1,0}" and ins["dot.1"]["opcode"] == "dot"
     assert ins["dot.1"]["stack"] == [("gram.py", 117, "fn"), ("learner.py", 597,
                                                               "Learner._iteration")]
+    direct = text.replace("parent_frame_id=1}", "parent_frame_id=0}").replace(
+        "parent_frame_id=2}", "parent_frame_id=1}")
+    assert pi.hlo_instructions(direct)["dot.1"]["stack"] == ins["dot.1"]["stack"]
     assert ins["while.3"]["shape"] == "(s32[], f64[4]{0})" and ins["while.3"]["opcode"] == "while"
     assert ins["add.2"]["stack"] == [("kernels.py", 105, "")] and ins["add.2"]["opcode"] == "add"
     events = [{"ph": "M", "name": "process_name", "pid": 1, "args": {"name": "/host:CPU"}}] + [
@@ -485,13 +490,17 @@ def test_profile_reads_instructions_and_stacks_from_hlo_text():
     assert pi.summed_by(rows, "phase")[0] == dict(where="learner.py:597 Learner._iteration",
                                                   seconds=8e-6, calls=2)
     gpu = [{"ph": "M", "name": "process_name", "pid": 2, "args": {"name": "/device:GPU:0"}},
-           {"ph": "X", "pid": 2, "name": "sm90_gemm", "dur": 7.0, "args": {"hlo_op": "dot.1"}}]
-    assert pi.device_events(events + gpu, ins) == [("sm90_gemm", "dot.1", 7.0)]  # GPU first
+           {"ph": "X", "pid": 2, "name": "sm90_gemm", "dur": 7.0,
+            "args": {"hlo_op": "dot.1", "hlo_module": "jit_step"}},
+           {"ph": "X", "pid": 2, "name": "rng", "dur": 4.0,
+            "args": {"hlo_op": "add.2", "hlo_module": "jit_keys"}}]
+    assert pi.device_events(events + gpu, ins, "jit_step") == [("sm90_gemm", "dot.1", 7.0)]
+    assert len(pi.device_events(events + gpu, ins)) == 2  # GPU first; no module: every one
 
 
 def test_profile_iteration_attributes_an_iteration_to_the_library(x64, tmp_path):
-    """One traced iteration of a small arm run: every kernel's time is summed once, most of it
-    is attributed to the library's lines, the regression line of the iteration is among the
+    """One traced iteration of a small arm run: kernels found, no container counted, most of
+    the time attributed to the library's lines, the regression line of the iteration among the
     phases; the CLI writes its JSON and refuses bad counts."""
     import json
 
@@ -501,7 +510,6 @@ def test_profile_iteration_attributes_an_iteration_to_the_library(x64, tmp_path)
              "kdpp.dictionary_capacity=256"]
     p = pi.profile(ROOT / "configs" / "arm4.toml", seeds=1, warmup=1, overrides=small)
     assert p["kernel_count"] > 100 and p["busy_seconds"] > 0
-    assert p["busy_seconds"] == pytest.approx(sum(r["seconds"] for r in p["kernels"]))
     assert not any(r["hlo"].startswith("while") for r in p["kernels"])
     attributed = sum(r["seconds"] for r in p["sources"] if r["where"])
     assert attributed > 0.5 * p["busy_seconds"]

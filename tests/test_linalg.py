@@ -107,7 +107,8 @@ def test_lower_triangular_product_is_the_full_product(x64, rng, c, parts):
 
 def test_lower_triangular_product_skips_the_zero_blocks(monkeypatch):
     """In 4 row blocks of a 64 x 64 triangle the products read 16, 32, 48 and 64 of its columns:
-    10 of 16 blocks' FLOPs (what makes it faster than one full product)."""
+    10 of 16 blocks' FLOPs (what makes it faster than one full product); a matrix too small for
+    the blocks takes one product; ``inverse_solve`` passes ``parts`` on."""
     from kdpp_jax import linalg
 
     shapes = []
@@ -119,6 +120,15 @@ def test_lower_triangular_product_skips_the_zero_blocks(monkeypatch):
     shapes.clear()
     linalg.lower_triangular_product(jnp.eye(64), jnp.ones((64, 3)), HIGHEST, 4, transpose=True)
     assert shapes == [(16, 64), (16, 48), (16, 32), (16, 16)]
+    shapes.clear()  # fewer than 2 rows a block: one product
+    linalg.lower_triangular_product(jnp.eye(5), jnp.ones((5, 3)), HIGHEST, 4)
+    assert shapes == [(5, 5)]
+    shapes.clear()  # inverse_solve passes its parts on, and takes the backend's without them
+    linalg.inverse_solve(jnp.eye(64), jnp.ones((64, 3)), HIGHEST, parts=2)
+    assert shapes == [(32, 32), (32, 64)]
+    shapes.clear()
+    linalg.inverse_solve(jnp.eye(64), jnp.ones((64, 3)), HIGHEST)
+    assert len(shapes) == linalg.inverse_parts()
 
 
 def padded_factor(rng, c, count):
