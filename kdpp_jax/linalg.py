@@ -213,8 +213,7 @@ def lower_triangular_product(lower, rhs, precision=HIGHEST, parts: int = 4,
         raise ValueError(f"parts must be >= 1, got {parts}")
     if parts == 1 or c < 2 * parts:
         return jnp.matmul(lower.T if transpose else lower, rhs, precision=precision)
-    step = -(-c // parts)
-    edges = [(s, min(s + step, c)) for s in range(0, c, step)]
+    edges = _blocks(c, -(-c // parts))
     if transpose:  # row block [s, e) of T^T is T[s:, s:e]^T: T's rows from s on
         blocks = [jnp.matmul(lower[s:, s:e].T, rhs[s:], precision=precision) for s, e in edges]
     else:  # row block [s, e) of T is zero past column e
@@ -229,7 +228,7 @@ def inverse_solve(inv, rhs, precision=HIGHEST, transpose: bool = False,
     :func:`lower_triangular_product` in ``parts`` row blocks (None: :func:`inverse_parts`, the
     backend's), skipping the inverse's zero blocks; a vector by one matrix-vector product."""
     if rhs.ndim == 1:
-        return jnp.matmul(inv.T if transpose else inv, rhs, precision=precision)
+        parts = 1
     return lower_triangular_product(inv, rhs, precision,
                                     inverse_parts() if parts is None else parts, transpose)
 

@@ -1163,6 +1163,29 @@ def bench_e2e(configs, seeds_list, extra_sets, out_root: Path) -> list[dict]:
     return rows
 
 
+def seeded_run(config, sets, iterations: int):
+    """``(cfg, learner, step)`` for ``iterations`` iterations of ``config`` with ``sets``
+    (``kdpp.max_iterations`` raised to them if below: the store holds max_iterations x I x J),
+    ``step`` the iteration over a leading seed axis as ``kdpp-train`` batches it."""
+    from kdpp_jax.config import load_config
+    from kdpp_jax.train import build_learner, seed_batched
+
+    cfg = load_config(config, list(sets))
+    if cfg.kdpp.max_iterations < iterations:
+        cfg = load_config(config, list(sets) + [f"kdpp.max_iterations={iterations}"])
+    learner = build_learner(cfg)
+    return cfg, learner, seed_batched(learner, learner.iteration)
+
+
+def iteration_keys(seed: int, k: int):
+    """``t -> (k,)`` keys of iteration t for ``k`` seeds, as ``kdpp-train`` makes them
+    (``fold_in`` of each seed's key)."""
+    import jax
+
+    keys = jax.random.split(jax.random.PRNGKey(seed), k)
+    return lambda t: jax.vmap(lambda kk: jax.random.fold_in(kk, t))(keys)
+
+
 def bench_seeds(configs, seeds_list, iterations: int, extra_sets) -> list[dict]:
     """Seconds per iteration of ``K`` seeds in one program against one seed, on the same work.
 
@@ -1175,26 +1198,20 @@ def bench_seeds(configs, seeds_list, iterations: int, extra_sets) -> list[dict]:
     """
     import jax
 
-    from kdpp_jax.config import load_config
-    from kdpp_jax.train import build_learner, seed_batched, stack_states
+    from kdpp_jax.train import stack_states
 
     rows = part_rows()
     for config in configs:
         path = ROOT / config if not Path(config).is_absolute() else config
-        sets = list(extra_sets.get(Path(config).stem, []))
-        cfg = load_config(path, sets)
-        if cfg.kdpp.max_iterations < iterations:  # the store holds max_iterations x I x J
-            cfg = load_config(path, sets + [f"kdpp.max_iterations={iterations}"])
-        learner = build_learner(cfg)
+        cfg, learner, step = seeded_run(path, extra_sets.get(Path(config).stem, []), iterations)
         batching = getattr(learner, "seed_batching", "vmap")
-        step = seed_batched(learner, learner.iteration)
         per_k = {}
         for k in seeds_list:
             state = stack_states([learner.init()] * k)
-            keys = jax.random.split(jax.random.PRNGKey(cfg.run.seed), k)
+            keys_at = iteration_keys(cfg.run.seed, k)
             times = []
             for t in range(iterations):
-                kt = jax.vmap(lambda kk: jax.random.fold_in(kk, t))(keys)
+                kt = keys_at(t)
                 t0 = time.perf_counter()
                 state, metrics = step(state, kt)
                 jax.block_until_ready(metrics)

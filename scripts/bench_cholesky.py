@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -37,6 +36,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "scripts"))
 
 import bench  # noqa: E402
+from kdpp_jax.checkpoint import write_atomic  # noqa: E402
 from kdpp_jax.kernels import HIGHEST  # noqa: E402
 from kdpp_jax.linalg import (  # noqa: E402
     blocked_cholesky,
@@ -126,9 +126,8 @@ def main(argv=None) -> int:
     a.json.parent.mkdir(parents=True, exist_ok=True)
 
     def write(rows, partial=True):  # whole after every row: a file that is there is whole
-        tmp = a.json.with_name(a.json.name + ".tmp")
-        tmp.write_text(json.dumps(dict(device=device, rows=rows, partial=partial), indent=1))
-        os.replace(tmp, a.json)
+        text = json.dumps(dict(device=device, rows=rows, partial=partial), indent=1)
+        write_atomic(a.json, lambda f: f.write(text.encode()))
 
     rows = run({n: table[n] for n in names}, blocks, repeats=3 if a.quick else 10,
                log=lambda s: print(s, flush=True), on_row=write)

@@ -37,6 +37,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "scripts"))
 
 #: one HLO instruction of an ``as_text()`` dump: ``%name = shape opcode(...)``, with its metadata
 _INSTRUCTION = re.compile(r"^\s*(?:ROOT )?%?([\w.\-]+) = (.*)$")
@@ -223,22 +224,14 @@ def profile(config: str, seeds: int = 1, warmup: int = 3, overrides=(),
     import jax
     import numpy as np
 
-    from kdpp_jax.config import load_config
-    from kdpp_jax.train import build_learner, device_description, seed_batched, stack_states
+    from bench import iteration_keys, seeded_run
+    from kdpp_jax.train import device_description, stack_states
 
     if seeds < 1 or warmup < 1:
         raise ValueError(f"seeds and warmup must be >= 1, got {seeds} and {warmup}")
-    cfg = load_config(config, list(overrides))
-    if cfg.kdpp.max_iterations < warmup + 1:  # the store holds max_iterations x I x J samples
-        cfg = load_config(config, list(overrides) + [f"kdpp.max_iterations={warmup + 1}"])
-    learner = build_learner(cfg)
-    step = seed_batched(learner, learner.iteration)
+    cfg, learner, step = seeded_run(config, overrides, warmup + 1)
     state = stack_states([learner.init()] * seeds)
-    keys = jax.random.split(jax.random.PRNGKey(cfg.run.seed), seeds)
-
-    def keys_at(t):
-        return jax.vmap(lambda k: jax.random.fold_in(k, t))(keys)
-
+    keys_at = iteration_keys(cfg.run.seed, seeds)
     for t in range(warmup):
         state, metrics = step(state, keys_at(t))
         jax.block_until_ready(metrics)
