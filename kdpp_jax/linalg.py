@@ -18,6 +18,10 @@ chosen by ``run.triangular_solve`` and always with a float32 dot algorithm; ``"x
 default until the GPU figures say otherwise. The Python loop over the ``C / block`` steps is
 unrolled (static slices), so it is built for a fixed capacity.
 
+A vector ``B`` (the regression's solves against the system's factor) of the ``"xla"`` form is, on
+a GPU, :func:`block_substitution` (diagonal blocks' inverses, then two matrix-vector products a
+block), where one triangular solve is latency-bound (:data:`VECTOR_SOLVE_BLOCKS`).
+
 :func:`cholesky` is the same choice for the factor of the ``C x C`` system (``run.cholesky``):
 XLA's one call (LAPACK ``potrf``, cuSOLVER on a GPU), a blocked left-looking factorisation
 (``"blocked"``) whose ``C^3 / 3`` FLOPs are matmuls but for the ``block x block`` diagonal
@@ -36,6 +40,8 @@ the C x C array it keeps per seed).
 """
 
 from __future__ import annotations
+
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -91,12 +97,83 @@ def uses_blocked(precision, method: str) -> bool:
     return method == "blocked" or isinstance(precision, jax.lax.DotAlgorithmPreset)
 
 
+#: where a vector solve (``B (C,)``, the system's and alpha's solves of the regression) of the
+#: ``"xla"`` form is :func:`block_substitution` instead of one triangular solve, per backend:
+#: ``(largest order C, diagonal block rows)`` pairs, the first whose order holds C. cuBLAS's
+#: vector triangular solve is latency-bound, and batched (seeds vmapped) far more so: on one
+#: NVIDIA H100 (jax 0.11.2, float64, ``L^-T L^-1 b`` as the system's solve, queued;
+#: ``docs/performance.md``, "Vector solves by diagonal-block inverses") ten seeds at C = 1792
+#: took 3.44 ms as batched triangular solves, 0.49 ms in 128-row blocks, 0.66 in 256; one seed at
+#: C = 4096 0.70 ms against 0.52 (256) and 0.73 (128); one at C = 1792 0.29 against 0.28 (128),
+#: the same error against numpy (9e-15). None on the CPU, where LAPACK's solve is not slower.
+VECTOR_SOLVE_BLOCKS = {"gpu": ((2048, 128), (1 << 62, 256))}
+
+
+def vector_solve_block(c: int) -> int | None:
+    """The diagonal block rows of :func:`block_substitution` for a vector solve of order ``c``
+    on the default backend (:data:`VECTOR_SOLVE_BLOCKS`), or None: one triangular solve (also
+    where ``c`` is under two blocks)."""
+    for top, block in VECTOR_SOLVE_BLOCKS.get(jax.default_backend(), ()):
+        if c <= top:
+            return block if c >= 2 * block else None
+    return None
+
+
+def diagonal_block_inverses(chol, block: int) -> tuple[jax.Array, jax.Array | None]:
+    """Inverses of a lower factor's diagonal blocks of ``block`` rows: the whole blocks' stacked
+    ``(C // block, block, block)`` (one batched solve against the identity) and the last, shorter
+    block's (None where ``block`` divides C)."""
+    c = chol.shape[0]
+    whole = c // block
+    diag = jnp.stack([chol[s:s + block, s:s + block] for s in range(0, whole * block, block)])
+    eye = jnp.broadcast_to(jnp.eye(block, dtype=chol.dtype), diag.shape)
+    full = solve_triangular(diag, eye, lower=True)
+    rest = None
+    if whole * block < c:
+        tail = chol[whole * block:, whole * block:]
+        rest = solve_triangular(tail, jnp.eye(tail.shape[0], dtype=chol.dtype), lower=True)
+    return full, rest
+
+
+def block_substitution(chol, rhs, block: int, transpose: bool = False,
+                       precision=HIGHEST) -> jax.Array:
+    """``L^-1 b`` (``L^-T b`` with ``transpose``) for a lower ``L (C, C)`` and a vector
+    ``b (C,)``, by substitution over diagonal blocks of ``block`` rows whose inverses are formed
+    first (:func:`diagonal_block_inverses`): block i of the result is
+    ``D_i^-1 (b_i - L_i,<i x_<i)`` (forward) or ``D_i^-T (b_i - L_>i,i^T x_>i)`` (backward), two
+    matrix-vector products a block, ``C / block`` steps instead of a solve's C. The products with
+    the blocks' inverses round like a substitution within each block (error bound of the order of
+    ``cond(D_i)`` times the rounding unit; tested against numpy in float64 and float32)."""
+    c = chol.shape[0]
+    edges = _blocks(c, block)
+    full, rest = diagonal_block_inverses(chol, block)
+    dot = functools.partial(jnp.matmul, precision=precision)
+    xs = [None] * len(edges)
+    for i in (reversed(range(len(edges))) if transpose else range(len(edges))):
+        s, e = edges[i]
+        inv = full[i] if i < full.shape[0] else rest
+        r = rhs[s:e]
+        if transpose:
+            if e < c:
+                r = r - dot(chol[e:, s:e].T, jnp.concatenate(xs[i + 1:]))
+            xs[i] = dot(inv.T, r)
+        else:
+            if s > 0:
+                r = r - dot(chol[s:e, :s], jnp.concatenate(xs[:i]))
+            xs[i] = dot(inv, r)
+    return jnp.concatenate(xs)
+
+
 def lower_solve(chol, rhs, precision=HIGHEST, method: str = "xla",
                 transpose: bool = False) -> jax.Array:
     """``L^-1 B`` (or ``L^-T B`` with ``transpose``) for the dictionary's lower factor ``L`` and
     ``B (C, n)`` (or ``(C,)``): the form ``method`` names, the blocked one with a float32 dot
-    algorithm as ``precision`` (module docstring)."""
+    algorithm as ``precision`` (module docstring). A vector in the ``"xla"`` form is
+    :func:`block_substitution` where :func:`vector_solve_block` names a block (a GPU)."""
     if not uses_blocked(precision, method):
+        block = vector_solve_block(chol.shape[0]) if rhs.ndim == 1 else None
+        if block is not None:
+            return block_substitution(chol, rhs, block, transpose, precision)
         return solve_triangular(chol, rhs, lower=True, trans=1 if transpose else 0)
     solve = blocked_lower_transposed_solve if transpose else blocked_lower_solve
     if rhs.ndim == 1:
@@ -189,8 +266,9 @@ def lower_inverse_by_solve(chol, precision=HIGHEST, method: str = "xla") -> jax.
 #: row blocks of :func:`lower_triangular_product` where :func:`inverse_solve` is not told: 4 on
 #: the CPU (10 of 16 block products, (4 + 1) / 8 of the FLOPs; on a 2-core AMD EPYC, float64,
 #: C = 2048, n = 1000, ``bench.py --parts linalg --sizes "arm 1 seed"``: 85.5 ms in 4 blocks
-#: against 121.6 ms for one product), 1 (one matmul) elsewhere until measured on a GPU, where
-#: smaller products run further from the matmul rate. Chosen by ``jax.default_backend()``
+#: against 121.6 ms for one product), 1 (one matmul) elsewhere: on an H100 the smaller products
+#: run further from the matmul rate (the hand-size update 11.43-11.47 against 11.10-11.14 ms
+#: queued in 4 blocks, 2026-12-23). Chosen by ``jax.default_backend()``
 INVERSE_PARTS = {"cpu": 4}
 
 

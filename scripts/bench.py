@@ -670,8 +670,8 @@ def bench_linalg(quick: bool, names=None) -> list[dict]:
     from jax.scipy.linalg import solve_triangular
 
     from kdpp_jax.kernels import FLOAT32_ALGORITHMS
-    from kdpp_jax.linalg import (SOLVE_BLOCK, blocked_cholesky, blocked_lower_solve,
-                                 lower_triangular_product)
+    from kdpp_jax.linalg import (SOLVE_BLOCK, block_substitution, blocked_cholesky,
+                                 blocked_lower_solve, lower_triangular_product)
 
     rows = part_rows()
     variants = [("float64", "highest"), ("float32", "highest")] + [
@@ -686,6 +686,7 @@ def bench_linalg(quick: bool, names=None) -> list[dict]:
         a64 = g64 + 1e-4 * np.eye(c)
         l64 = np.linalg.cholesky(a64)
         inv64 = np.stack([np.tril(np.linalg.inv(m)) for m in chol64])  # run.gram_inverse's
+        vec64 = np.stack([np.linalg.solve(a64[i], rhs64[i, :, 0]) for i in range(batch)])
         for dtype, prec in variants:
             dt = jnp.dtype(dtype)
             pr = precision_of(prec)
@@ -709,6 +710,18 @@ def bench_linalg(quick: bool, names=None) -> list[dict]:
                     jax.vmap(lambda l, b: solve_triangular(l, b, lower=True)), (chol, rhs),
                     c * c * n, p64)
                 ops["cholesky"] = (jax.vmap(jnp.linalg.cholesky), (a,), c ** 3 / 3, l64)
+                # the system's two vector solves L^-T L^-1 b (regression.dual_weights): one
+                # triangular solve each, and by diagonal-block inverses (the GPU's form,
+                # kdpp_jax.linalg.VECTOR_SOLVE_BLOCKS)
+                lsys, bvec = jnp.asarray(l64, dt), jnp.asarray(rhs64[:, :, 0], dt)
+                ops["vector solves"] = (jax.vmap(lambda l, b: solve_triangular(
+                    l, solve_triangular(l, b, lower=True), lower=True, trans=1)), (lsys, bvec),
+                    2 * c * c, vec64)
+                for k in (128, 256):
+                    ops[f"vector solves, {k}-row block inverses"] = (jax.vmap(
+                        lambda l, b, k=k: block_substitution(
+                            l, block_substitution(l, b, k, False, pr), k, True, pr)),
+                        (lsys, bvec), 2 * c * c, vec64)
             for op, (f, args, flops, ref) in ops.items():
                 f = jax.jit(f)
                 t, first = timeit(f, *args, repeats=3 if quick else 10, budget_s=20.0)

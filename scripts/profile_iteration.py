@@ -19,6 +19,8 @@ On a GPU the kernels are the device's (``/device:GPU`` in the trace, each carryi
 instruction); on the CPU they are the thunks of the host's trace that name an HLO instruction,
 so the tables run everywhere, but only a GPU's say where a GPU's time goes. The figures are one
 traced call: the profiler adds its own overhead to the host time, not to the kernels' times.
+XLA's GPU command buffers are turned off for the trace (``--command-buffers`` keeps them), since
+a kernel run inside one carries no HLO instruction (:data:`NO_COMMAND_BUFFERS`).
 """
 
 from __future__ import annotations
@@ -274,6 +276,22 @@ def print_profile(p: dict, top: int) -> None:
         print(f"{r['seconds'] * 1e3:8.3f} {r['calls']:5d}  {r['where'] or '(no metadata)'}")
 
 
+#: XLA's flag that runs no kernel in a GPU command buffer (CUDA graph). Inside one, a kernel's
+#: trace event names the buffer (``command_buffer_1202``), not its HLO instruction, so the tables
+#: could not place it: on an H100 (ten seeds of ``configs/arm4.toml`` with ``gram_inverse``,
+#: 2026-12-23) 72.9% of the busy time had no source line with XLA's default, none of it but
+#: the runtime's own copies without (busy 31.41 against 31.29 ms). The script sets it unless
+#: ``--command-buffers``; it acts only where jax has not started yet (a fresh process).
+NO_COMMAND_BUFFERS = "--xla_gpu_enable_command_buffer="
+
+
+def without_command_buffers() -> None:
+    """Adds :data:`NO_COMMAND_BUFFERS` to ``XLA_FLAGS`` (read when jax's backend starts)."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_gpu_enable_command_buffer" not in flags:
+        os.environ["XLA_FLAGS"] = (flags + " " + NO_COMMAND_BUFFERS).strip()
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("config")
@@ -284,9 +302,13 @@ def main(argv=None) -> int:
     p.add_argument("--phase", default=PHASE_FUNCTION,
                    help="the function whose lines the phase table names, e.g. Learner.regression")
     p.add_argument("--json", type=Path)
+    p.add_argument("--command-buffers", action="store_true",
+                   help="keep XLA's GPU command buffers (its default; see NO_COMMAND_BUFFERS)")
     a = p.parse_args(argv)
     if a.seeds < 1 or a.warmup < 1 or a.top < 1:
         p.error("--seeds, --warmup and --top must be >= 1")
+    if not a.command_buffers:
+        without_command_buffers()
     from kdpp_jax.config import ConfigError
 
     try:

@@ -245,7 +245,8 @@ def test_linalg_bench_rows(x64):
     ops = {(r["size"], r["op"], r["dtype"]) for r in rows}
     for size, *_ in bench.QUICK_LINALG_SIZES:
         for op in ("blocked solve", "P P^T", "triangular solve", "cholesky", "inverse product",
-                   "inverse product, 4 parts"):
+                   "inverse product, 4 parts", "vector solves",
+                   "vector solves, 128-row block inverses"):
             assert {(size, op, "float32"), (size, op, "float64")} <= ops
     assert all(r["seconds"] > 0 and r["tflops"] > 0 for r in rows)
     f32 = {(r["size"], r["op"]): r["rel_err_vs_float64"] for r in rows if r["dtype"] == "float32"}
@@ -255,6 +256,9 @@ def test_linalg_bench_rows(x64):
         # the block form skips only zeros: its float32 error is the one product's
         one, four = f32[size, "inverse product"], f32[size, "inverse product, 4 parts"]
         assert 0 < four < 2 * one and 0 < one < 2 * four
+        # the system's vector solves by diagonal-block inverses round like the solves
+        tri, blk = f32[size, "vector solves"], f32[size, "vector solves, 128-row block inverses"]
+        assert 0 < blk < 10 * tri and 0 < tri < 1e-4
 
 
 def test_klspi_bench_rows(x64):
@@ -498,16 +502,19 @@ def test_profile_reads_instructions_and_stacks_from_hlo_text():
     assert len(pi.device_events(events + gpu, ins)) == 2  # GPU first; no module: every one
 
 
-def test_profile_iteration_attributes_an_iteration_to_the_library(x64, tmp_path):
+def test_profile_iteration_attributes_an_iteration_to_the_library(x64, tmp_path, monkeypatch):
     """One traced iteration of a small arm run: kernels found, no container counted, most of
     the time attributed to the library's lines, the regression line of the iteration among the
-    phases; the CLI writes its JSON and refuses bad counts."""
+    phases; the CLI writes its JSON, turns XLA's GPU command buffers off unless told (a user's own
+    setting of that flag kept) and refuses bad counts."""
     import json
+    import os
 
     import profile_iteration as pi
 
     small = ["kdpp.num_trajectories=4", "kdpp.steps_per_trajectory=10",
              "kdpp.dictionary_capacity=256"]
+    monkeypatch.delenv("XLA_FLAGS", raising=False)  # restored after the test
     p = pi.profile(ROOT / "configs" / "arm4.toml", seeds=1, warmup=1, overrides=small)
     assert p["kernel_count"] > 100 and p["busy_seconds"] > 0
     assert not any(r["hlo"].startswith("while") for r in p["kernels"])
@@ -519,5 +526,9 @@ def test_profile_iteration_attributes_an_iteration_to_the_library(x64, tmp_path)
     assert pi.main([str(ROOT / "configs" / "arm4.toml"), "--warmup", "1", "--top", "3",
                     "--json", str(out)] + [a for s in small for a in ("--set", s)]) == 0
     assert json.loads(out.read_text())["seeds"] == 1
+    assert os.environ["XLA_FLAGS"].split()[-1] == pi.NO_COMMAND_BUFFERS
+    monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_enable_command_buffer=FUSION")
+    pi.without_command_buffers()
+    assert os.environ["XLA_FLAGS"] == "--xla_gpu_enable_command_buffer=FUSION"
     with pytest.raises(SystemExit):
         pi.main([str(ROOT / "configs" / "arm4.toml"), "--seeds", "0"])

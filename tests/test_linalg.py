@@ -62,6 +62,63 @@ def test_lower_solve_forms_agree(x64, rng, monkeypatch):
     assert diagonal_solves(monkeypatch, lambda: lower_solve(chol, rhs, HIGHEST, "blocked")) == 4
 
 
+@pytest.mark.parametrize("c, block", [(64, 16), (70, 16), (40, 32)])  # whole blocks, a short last
+def test_block_substitution_matches_float64_reference(x64, rng, c, block):
+    chol, b = factor(rng, c), rng.normal(size=c)
+    for transpose, want in ((False, np.linalg.solve(chol, b)), (True, np.linalg.solve(chol.T, b))):
+        got = jax.jit(lambda l, r, t=transpose: linalg.block_substitution(l, r, block, t))(
+            jnp.asarray(chol), jnp.asarray(b))
+        np.testing.assert_allclose(got, want, rtol=1e-11, atol=1e-12)
+    full, rest = linalg.diagonal_block_inverses(jnp.asarray(chol), block)
+    assert full.shape == (c // block, block, block)
+    assert (rest is None) == (c % block == 0)
+    k = (c // block - 1) * block  # the last whole block
+    np.testing.assert_allclose(full[-1], np.linalg.inv(chol[k:k + block, k:k + block]),
+                               rtol=1e-11, atol=1e-12)
+
+
+def test_block_substitution_float32_and_seeds_vmapped(rng):
+    """float32 near the float32 triangular solve's error, and vmapped over seeds (as the learner
+    runs ten seeds) each seed's own solve."""
+    chols = np.stack([factor(rng, 96) for _ in range(3)])
+    bs = rng.normal(size=(3, 96))
+    want = np.stack([np.linalg.solve(chols[i].T, np.linalg.solve(chols[i], bs[i]))
+                     for i in range(3)])
+
+    def two(sub):
+        def f(l, b):
+            return sub(l, sub(l, b, False), True)
+        return jax.jit(jax.vmap(f))
+
+    sub = lambda l, b, t: linalg.block_substitution(l, b, 32, t)  # noqa: E731
+    tri = lambda l, b, t: solve_triangular(l, b, lower=True, trans=1 if t else 0)  # noqa: E731
+    args = (jnp.asarray(chols, jnp.float32), jnp.asarray(bs, jnp.float32))
+    err = lambda x: np.max(np.abs(np.asarray(x, np.float64) - want)) / np.max(np.abs(want))  # noqa: E731
+    got, ref = err(two(sub)(*args)), err(two(tri)(*args))
+    assert got < 1e-5 and got < 10 * ref + 1e-7, (got, ref)
+
+
+def test_vector_solves_take_the_backend_rule(x64, rng, monkeypatch):
+    """lower_solve takes block_substitution for a vector where VECTOR_SOLVE_BLOCKS names a block
+    for the backend and the order, one triangular solve for a matrix and elsewhere; the
+    regression's dual weights agree either way."""
+    from kdpp_jax.regression import dual_weights
+
+    assert linalg.vector_solve_block(4096) is None or jax.default_backend() == "gpu"
+    monkeypatch.setattr(linalg, "VECTOR_SOLVE_BLOCKS",
+                        {jax.default_backend(): ((40, 8), (1 << 62, 32))})
+    assert [linalg.vector_solve_block(c) for c in (8, 16, 40, 63, 64, 100)] == [
+        None, 8, 8, None, 32, 32]
+    chol, fac = jnp.asarray(factor(rng, 70)), jnp.asarray(factor(rng, 70))
+    rhs = jnp.asarray(rng.normal(size=(70, 3)))
+    assert diagonal_solves(monkeypatch, lambda: lower_solve(chol, rhs[:, 0])) == 2  # whole blocks, rest
+    assert diagonal_solves(monkeypatch, lambda: lower_solve(chol, rhs)) == 1
+    got = dual_weights(chol, fac, rhs[:, 0])
+    monkeypatch.setattr(linalg, "VECTOR_SOLVE_BLOCKS", {})
+    assert diagonal_solves(monkeypatch, lambda: lower_solve(chol, rhs[:, 0])) == 1
+    np.testing.assert_allclose(got, dual_weights(chol, fac, rhs[:, 0]), rtol=1e-10)
+
+
 @pytest.mark.parametrize("method, leaf", [("xla", 8), ("xla", 256), ("blocked", 16)])
 def test_factor_inverse_solves_match_float64_reference(x64, rng, method, leaf):
     """``lower_inverse`` (recursive halving down to ``leaf`` rows: 8 gives four levels of 70
@@ -261,7 +318,9 @@ def test_blocked_cholesky_fails_like_xla_and_jitter_recovers(x64, rng, monkeypat
 def test_learner_with_blocked_solves_learns_the_same(x64, monkeypatch):
     """Three iterations of a small arm with every wide solve and the system's Cholesky factor
     blocked (8 rows per block, so the factor of capacity 96 takes 12; the factor left-looking,
-    and right-looking by products) repeat the one-call learner to rounding."""
+    and right-looking by products), or with the vector solves by diagonal-block inverses (the
+    GPU's form; 40-row blocks: two and a short last one), repeat the one-call learner to
+    rounding."""
     from envs.arm import PlanarArm
     from kdpp_jax.learner import LearnerConfig, make_learner
 
@@ -270,17 +329,24 @@ def test_learner_with_blocked_solves_learns_the_same(x64, monkeypatch):
                         max_iterations=3, dictionary_capacity=96, chunk_size=32,
                         state_length_scale=1.0)
     states = {}
-    for solve, factor in (("xla", "xla"), ("blocked", "blocked"), ("blocked", "right_looking")):
+    vector_blocks = {jax.default_backend(): ((1 << 62, 40),)}
+    for name, solve, factor in (("xla", "xla", "xla"), ("blocked", "blocked", "blocked"),
+                                ("right_looking", "blocked", "right_looking"),
+                                ("vector blocks", "xla", "xla")):
         learner = make_learner(PlanarArm(3), cfg, dtype=jnp.float64, solve=solve, factor=factor,
                                num_block_sizes=1)  # the whole capacity: 12 blocks of 8
         assert learner.block_sizes == (96,)
         step = jax.jit(learner.iteration)
         state = learner.init()
-        for t in range(3):
-            state, m = step(state, jax.random.PRNGKey(t))
-            assert bool(m["solve_ok"])
-        states[factor] = state
-    for form in ("blocked", "right_looking"):
+        with monkeypatch.context() as m:
+            if name == "vector blocks":
+                m.setattr(linalg, "VECTOR_SOLVE_BLOCKS", vector_blocks)
+                assert linalg.vector_solve_block(96) == 40
+            for t in range(3):
+                state, metrics = step(state, jax.random.PRNGKey(t))
+                assert bool(metrics["solve_ok"])
+        states[name] = state
+    for form in ("blocked", "right_looking", "vector blocks"):
         check_same_learning(learner, states["xla"], states[form])
 
 
@@ -291,6 +357,8 @@ def check_same_learning(learner, a, b):
     np.testing.assert_allclose(b.dictionary.chol, a.dictionary.chol, rtol=0, atol=1e-10)
     np.testing.assert_allclose(b.gram, a.gram, rtol=0, atol=1e-9 * float(jnp.abs(a.gram).max()))
     # alpha itself carries the factor's conditioning; the preferences it defines are what agree
+    # (here 3e-9 to 1e-8 of the largest for every form against the one-call learner: rounding,
+    # through a factor of condition number about 4e3 and its system's)
     obs = a.samples.obs[:int(a.samples.count)]
     psi = [learner.preferences_fn(s.dictionary, s.alpha, s.hyper.kernel)(obs) for s in (a, b)]
-    np.testing.assert_allclose(psi[1], psi[0], rtol=0, atol=1e-8 * float(jnp.abs(psi[0]).max()))
+    np.testing.assert_allclose(psi[1], psi[0], rtol=0, atol=3e-8 * float(jnp.abs(psi[0]).max()))
