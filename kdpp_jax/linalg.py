@@ -105,7 +105,8 @@ def uses_blocked(precision, method: str) -> bool:
 #: ``docs/performance.md``, "Vector solves by diagonal-block inverses") ten seeds at C = 1792
 #: took 3.44 ms as batched triangular solves, 0.49 ms in 128-row blocks, 0.66 in 256; one seed at
 #: C = 4096 0.70 ms against 0.52 (256) and 0.73 (128); one at C = 1792 0.29 against 0.28 (128),
-#: the same error against numpy (9e-15). None on the CPU, where LAPACK's solve is not slower.
+#: the same error against numpy (9e-15). None on the CPU, where LAPACK's one solve was faster
+#: (0.26 against 0.78 ms in 128-row blocks at C = 256, 2-core AMD EPYC, ``bench.py --quick``).
 VECTOR_SOLVE_BLOCKS = {"gpu": ((2048, 128), (1 << 62, 256))}
 
 
