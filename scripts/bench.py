@@ -1179,7 +1179,11 @@ def bench_e2e(configs, seeds_list, extra_sets, out_root: Path) -> list[dict]:
 def seeded_run(config, sets, iterations: int):
     """``(cfg, learner, step)`` for ``iterations`` iterations of ``config`` with ``sets``
     (``kdpp.max_iterations`` raised to them if below: the store holds max_iterations x I x J),
-    ``step`` the iteration over a leading seed axis as ``kdpp-train`` batches it."""
+    ``step`` the iteration over a leading seed axis as ``kdpp-train`` batches it, its state
+    donated as there (since 2026-12-23, second session; the caller must not reuse a state it
+    passed in). Without donation each call copied the state's three C x C arrays: the compiled
+    program has three such copies without it and none with it (a small arm, CPU), and ten arm4
+    seeds' profile on an H100 three copies of 10 x 2048 x 2048, 0.66 of 31.3 ms."""
     from kdpp_jax.config import load_config
     from kdpp_jax.train import build_learner, seed_batched
 
@@ -1187,7 +1191,7 @@ def seeded_run(config, sets, iterations: int):
     if cfg.kdpp.max_iterations < iterations:
         cfg = load_config(config, list(sets) + [f"kdpp.max_iterations={iterations}"])
     learner = build_learner(cfg)
-    return cfg, learner, seed_batched(learner, learner.iteration)
+    return cfg, learner, seed_batched(learner, learner.iteration, donate=True)
 
 
 def iteration_keys(seed: int, k: int):
