@@ -41,8 +41,6 @@ the C x C array it keeps per seed).
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 from jax.scipy.linalg import solve_triangular
@@ -62,31 +60,49 @@ def _blocks(c: int, block: int | None):
     return [(s, min(s + block, c)) for s in range(0, c, block)]
 
 
-def blocked_lower_solve(chol, rhs, precision=HIGHEST, block: int | None = None) -> jax.Array:
-    """``L^-1 B`` for lower-triangular ``L (C, C)`` and ``B (C, n)``, by blocked forward
-    substitution with the off-diagonal products as matmuls at ``precision``."""
+def _diagonal_solve(chol, b, i, start, stop, transpose, precision, inverses):
+    """Block i's diagonal step of a blocked substitution: a triangular solve against
+    ``L[start:stop, start:stop]`` (``inverses`` None), else the product with that block's inverse
+    from :func:`diagonal_block_inverses`."""
+    if inverses is None:
+        return solve_triangular(chol[start:stop, start:stop], b, lower=True,
+                                trans=1 if transpose else 0)
+    full, rest = inverses
+    inv = full[i] if i < full.shape[0] else rest
+    return jnp.matmul(inv.T if transpose else inv, b, precision=precision)
+
+
+def blocked_lower_solve(chol, rhs, precision=HIGHEST, block: int | None = None,
+                        inverses=None) -> jax.Array:
+    """``L^-1 B`` for lower-triangular ``L (C, C)`` and ``B (C, n)`` or ``(C,)``, by blocked
+    forward substitution with the off-diagonal products as matmuls at ``precision``; the
+    diagonal blocks solved, or multiplied by their ``inverses`` (:func:`diagonal_block_inverses`
+    of the same ``block``)."""
     parts = []
-    for start, stop in _blocks(chol.shape[0], block):
+    for i, (start, stop) in enumerate(_blocks(chol.shape[0], block)):
         b = rhs[start:stop]
         if parts:
             b = b - jnp.matmul(chol[start:stop, :start], jnp.concatenate(parts, axis=0),
                                precision=precision)
-        parts.append(solve_triangular(chol[start:stop, start:stop], b, lower=True))
+        parts.append(_diagonal_solve(chol, b, i, start, stop, False, precision, inverses))
     return jnp.concatenate(parts, axis=0)
 
 
-def blocked_lower_transposed_solve(chol, rhs, precision=HIGHEST,
-                                   block: int | None = None) -> jax.Array:
-    """``L^-T B`` for lower-triangular ``L (C, C)`` and ``B (C, n)``, by blocked backward
-    substitution with the off-diagonal products as matmuls at ``precision``."""
+def blocked_lower_transposed_solve(chol, rhs, precision=HIGHEST, block: int | None = None,
+                                   inverses=None) -> jax.Array:
+    """``L^-T B`` for lower-triangular ``L (C, C)`` and ``B (C, n)`` or ``(C,)``, by blocked
+    backward substitution with the off-diagonal products as matmuls at ``precision``
+    (``inverses`` as in :func:`blocked_lower_solve`)."""
     c = chol.shape[0]
+    edges = _blocks(c, block)
     parts = []  # the solved blocks, last first
-    for start, stop in reversed(_blocks(c, block)):
+    for i in reversed(range(len(edges))):
+        start, stop = edges[i]
         b = rhs[start:stop]
         if parts:
             below = jnp.concatenate(parts[::-1], axis=0)  # rows stop .. C of the result
             b = b - jnp.matmul(chol[stop:, start:stop].T, below, precision=precision)
-        parts.append(solve_triangular(chol[start:stop, start:stop], b, lower=True, trans=1))
+        parts.append(_diagonal_solve(chol, b, i, start, stop, True, precision, inverses))
     return jnp.concatenate(parts[::-1], axis=0)
 
 
@@ -139,30 +155,14 @@ def diagonal_block_inverses(chol, block: int) -> tuple[jax.Array, jax.Array | No
 def block_substitution(chol, rhs, block: int, transpose: bool = False,
                        precision=HIGHEST) -> jax.Array:
     """``L^-1 b`` (``L^-T b`` with ``transpose``) for a lower ``L (C, C)`` and a vector
-    ``b (C,)``, by substitution over diagonal blocks of ``block`` rows whose inverses are formed
-    first (:func:`diagonal_block_inverses`): block i of the result is
-    ``D_i^-1 (b_i - L_i,<i x_<i)`` (forward) or ``D_i^-T (b_i - L_>i,i^T x_>i)`` (backward), two
-    matrix-vector products a block, ``C / block`` steps instead of a solve's C. The products with
-    the blocks' inverses round like a substitution within each block (error bound of the order of
-    ``cond(D_i)`` times the rounding unit; tested against numpy in float64 and float32)."""
-    c = chol.shape[0]
-    edges = _blocks(c, block)
-    full, rest = diagonal_block_inverses(chol, block)
-    dot = functools.partial(jnp.matmul, precision=precision)
-    xs = [None] * len(edges)
-    for i in (reversed(range(len(edges))) if transpose else range(len(edges))):
-        s, e = edges[i]
-        inv = full[i] if i < full.shape[0] else rest
-        r = rhs[s:e]
-        if transpose:
-            if e < c:
-                r = r - dot(chol[e:, s:e].T, jnp.concatenate(xs[i + 1:]))
-            xs[i] = dot(inv.T, r)
-        else:
-            if s > 0:
-                r = r - dot(chol[s:e, :s], jnp.concatenate(xs[:i]))
-            xs[i] = dot(inv, r)
-    return jnp.concatenate(xs)
+    ``b (C,)``, by the blocked substitution (:func:`blocked_lower_solve`, its transpose) over
+    diagonal blocks of ``block`` rows whose inverses are formed first
+    (:func:`diagonal_block_inverses`): two matrix-vector products a block, ``C / block`` steps
+    instead of a solve's C. The products with the blocks' inverses round like a substitution
+    within each block (error bound of the order of ``cond(D_i)`` times the rounding unit; tested
+    against numpy in float64 and float32)."""
+    solve = blocked_lower_transposed_solve if transpose else blocked_lower_solve
+    return solve(chol, rhs, precision, block, diagonal_block_inverses(chol, block))
 
 
 def lower_solve(chol, rhs, precision=HIGHEST, method: str = "xla",
