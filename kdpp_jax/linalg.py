@@ -18,9 +18,10 @@ chosen by ``run.triangular_solve`` and always with a float32 dot algorithm; ``"x
 default until the GPU figures say otherwise. The Python loop over the ``C / block`` steps is
 unrolled (static slices), so it is built for a fixed capacity.
 
-A vector ``B`` (the regression's solves against the system's factor) of the ``"xla"`` form is, on
-a GPU, :func:`block_substitution` (diagonal blocks' inverses, then two matrix-vector products a
-block), where one triangular solve is latency-bound (:data:`VECTOR_SOLVE_BLOCKS`).
+A vector ``B`` (the regression's solves against the system's factor) of the ``"xla"`` form is, in
+a vmapped batch of factors on a GPU (seeds), :func:`block_substitution` (diagonal blocks'
+inverses, then two matrix-vector products a block), where a batched triangular solve is
+latency-bound (:func:`vector_solve`, :data:`VECTOR_SOLVE_BLOCKS`).
 
 :func:`cholesky` is the same choice for the factor of the ``C x C`` system (``run.cholesky``):
 XLA's one call (LAPACK ``potrf``, cuSOLVER on a GPU), a blocked left-looking factorisation
@@ -114,23 +115,29 @@ def uses_blocked(precision, method: str) -> bool:
 
 
 #: where a vector solve (``B (C,)``, the system's and alpha's solves of the regression) of the
-#: ``"xla"`` form is :func:`block_substitution` instead of one triangular solve, per backend:
-#: ``(largest order C, diagonal block rows)`` pairs, the first whose order holds C. cuBLAS's
-#: vector triangular solve is latency-bound, and batched (seeds vmapped) far more so: on one
-#: NVIDIA H100 (jax 0.11.2, float64, ``L^-T L^-1 b`` as the system's solve, queued;
-#: ``docs/performance.md``, "Vector solves by diagonal-block inverses") ten seeds at C = 1792
-#: took 3.44 ms as batched triangular solves, 0.49 ms in 128-row blocks, 0.66 in 256; one seed at
-#: C = 4096 0.70 ms against 0.52 (256) and 0.73 (128); one at C = 1792 0.29 against 0.28 (128),
-#: the same error against numpy (9e-15). None on the CPU, where LAPACK's one solve was faster
-#: (0.26 against 0.78 ms in 128-row blocks at C = 256, 2-core AMD EPYC, ``bench.py --quick``).
-VECTOR_SOLVE_BLOCKS = {"gpu": ((2048, 128), (1 << 62, 256))}
+#: ``"xla"`` form is :func:`block_substitution` instead of one triangular solve, per backend and
+#: for ``"batched"`` systems (a vmapped batch of factors, as ten seeds are) or ``"single"`` ones:
+#: ``(largest order C, diagonal block rows)`` pairs, the first whose order holds C; none listed,
+#: one triangular solve. cuBLAS's batched vector triangular solve is latency-bound far beyond one
+#: solve: on one NVIDIA H100 (jax 0.11.2, float64, ``L^-T L^-1 b`` as the system's solve,
+#: queued; ``docs/performance.md``, "Vector solves by diagonal-block inverses") ten seeds at
+#: C = 1792 took 3.44 ms as batched triangular solves, 0.49 ms in 128-row blocks, 0.66 in 256,
+#: the same error against numpy (9e-15); end to end, ten ``configs/arm4.toml`` seeds with
+#: ``gram_inverse`` took 27.9 against 31.0 ms an iteration on an H200. For one system the blocks
+#: gained at most 0.18 ms alone (H100, C = 4096: 0.70 against 0.52 ms in 256-row blocks; 0.29
+#: against 0.28 at C = 1792) and lost end to end: the hand-size update took 12.8-13.0 ms queued
+#: with them against 11.6-12.2 without on an H200. So a single system keeps one solve. None on
+#: the CPU, where LAPACK's one solve was faster (0.26 against 0.78 ms in 128-row blocks at C = 256,
+#: 2-core AMD EPYC, ``bench.py --quick``).
+VECTOR_SOLVE_BLOCKS = {"gpu": {"batched": ((2048, 128), (1 << 62, 256))}}
 
 
-def vector_solve_block(c: int) -> int | None:
+def vector_solve_block(c: int, batched: bool = False) -> int | None:
     """The diagonal block rows of :func:`block_substitution` for a vector solve of order ``c``
-    on the default backend (:data:`VECTOR_SOLVE_BLOCKS`), or None: one triangular solve (also
-    where ``c`` is under two blocks)."""
-    for top, block in VECTOR_SOLVE_BLOCKS.get(jax.default_backend(), ()):
+    on the default backend, of a batch of systems or of one (:data:`VECTOR_SOLVE_BLOCKS`), or
+    None: one triangular solve (also where ``c`` is under two blocks)."""
+    rules = VECTOR_SOLVE_BLOCKS.get(jax.default_backend(), {})
+    for top, block in rules.get("batched" if batched else "single", ()):
         if c <= top:
             return block if c >= 2 * block else None
     return None
@@ -165,16 +172,51 @@ def block_substitution(chol, rhs, block: int, transpose: bool = False,
     return solve(chol, rhs, precision, block, diagonal_block_inverses(chol, block))
 
 
+def vector_solve(chol, rhs, transpose: bool = False, precision=HIGHEST) -> jax.Array:
+    """``L^-1 b`` (``L^-T b`` with ``transpose``) for a lower ``L (C, C)`` and ``b (C,)``: one
+    triangular solve, or :func:`block_substitution` where :func:`vector_solve_block` names a
+    block, and, vmapped, the backend's rule for a batch: a batch of factors by the batched rule
+    (``jax.custom_batching.custom_vmap`` tells the two apart), one factor against a batch of
+    vectors as one solve against the matrix of them."""
+    c = chol.shape[0]
+    single, batch = vector_solve_block(c), vector_solve_block(c, batched=True)
+    trans = 1 if transpose else 0
+
+    def one(l, b, block):
+        if block is None:
+            return solve_triangular(l, b, lower=True, trans=trans)
+        return block_substitution(l, b, block, transpose, precision)
+
+    if single == batch:  # the same form either way: batched as JAX batches it
+        return one(chol, rhs, single)
+
+    @jax.custom_batching.custom_vmap
+    def solve(l, b):
+        return one(l, b, single)
+
+    @solve.def_vmap
+    def solve_batch(axis_size, in_batched, l, b):
+        l_batched, b_batched = in_batched
+        if not (l_batched or b_batched):
+            return one(l, b, single), False
+        if not l_batched:  # one factor, n vectors: one solve against C x n
+            return solve_triangular(l, b.T, lower=True, trans=trans).T, True
+        if not b_batched:
+            b = jnp.broadcast_to(b, (axis_size,) + b.shape)
+        return jax.vmap(lambda x, y: one(x, y, batch))(l, b), True
+
+    return solve(chol, rhs)
+
+
 def lower_solve(chol, rhs, precision=HIGHEST, method: str = "xla",
                 transpose: bool = False) -> jax.Array:
     """``L^-1 B`` (or ``L^-T B`` with ``transpose``) for the dictionary's lower factor ``L`` and
     ``B (C, n)`` (or ``(C,)``): the form ``method`` names, the blocked one with a float32 dot
     algorithm as ``precision`` (module docstring). A vector in the ``"xla"`` form is
-    :func:`block_substitution` where :func:`vector_solve_block` names a block (a GPU)."""
+    :func:`vector_solve`."""
     if not uses_blocked(precision, method):
-        block = vector_solve_block(chol.shape[0]) if rhs.ndim == 1 else None
-        if block is not None:
-            return block_substitution(chol, rhs, block, transpose, precision)
+        if rhs.ndim == 1:
+            return vector_solve(chol, rhs, transpose, precision)
         return solve_triangular(chol, rhs, lower=True, trans=1 if transpose else 0)
     solve = blocked_lower_transposed_solve if transpose else blocked_lower_solve
     if rhs.ndim == 1:

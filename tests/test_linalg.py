@@ -36,6 +36,24 @@ def diagonal_solves(monkeypatch, f) -> int:
     return len(calls)
 
 
+def primitive_count(f, *args, name: str = "triangular_solve") -> int:
+    """How many ``name`` operations the jaxpr of ``f(*args)`` holds, nested jaxprs included (a
+    Python-call count would also see the traces that ``custom_vmap`` makes of its primal)."""
+    from jax.extend.core import ClosedJaxpr, Jaxpr
+
+    def count(jaxpr):
+        n = 0
+        for eqn in jaxpr.eqns:
+            n += eqn.primitive.name == name
+            for v in eqn.params.values():
+                for sub in v if isinstance(v, (tuple, list)) else (v,):
+                    if isinstance(sub, (ClosedJaxpr, Jaxpr)):
+                        n += count(sub.jaxpr if isinstance(sub, ClosedJaxpr) else sub)
+        return n
+
+    return count(jax.make_jaxpr(f)(*args).jaxpr)
+
+
 def factor(rng, c):
     a = rng.normal(size=(c, c))
     return np.linalg.cholesky(a @ a.T / c + np.eye(c))
@@ -100,15 +118,18 @@ def test_block_substitution_float32_and_seeds_vmapped(rng):
 
 def test_vector_solves_take_the_backend_rule(x64, rng, monkeypatch):
     """lower_solve takes block_substitution for a vector where VECTOR_SOLVE_BLOCKS names a block
-    for the backend and the order, one triangular solve for a matrix and elsewhere; the
-    regression's dual weights agree either way."""
+    for the backend, the order and one system, one triangular solve for a matrix and elsewhere;
+    the regression's dual weights agree either way."""
     from kdpp_jax.regression import dual_weights
 
-    assert linalg.vector_solve_block(4096) is None or jax.default_backend() == "gpu"
+    assert linalg.vector_solve_block(4096) is None
+    assert linalg.vector_solve_block(1792, batched=True) == (
+        128 if jax.default_backend() == "gpu" else None)
     monkeypatch.setattr(linalg, "VECTOR_SOLVE_BLOCKS",
-                        {jax.default_backend(): ((40, 8), (1 << 62, 32))})
+                        {jax.default_backend(): {"single": ((40, 8), (1 << 62, 32))}})
     assert [linalg.vector_solve_block(c) for c in (8, 16, 40, 63, 64, 100)] == [
         None, 8, 8, None, 32, 32]
+    assert linalg.vector_solve_block(64, batched=True) is None
     chol, fac = jnp.asarray(factor(rng, 70)), jnp.asarray(factor(rng, 70))
     rhs = jnp.asarray(rng.normal(size=(70, 3)))
     assert diagonal_solves(monkeypatch, lambda: lower_solve(chol, rhs[:, 0])) == 2  # whole blocks, rest
@@ -117,6 +138,47 @@ def test_vector_solves_take_the_backend_rule(x64, rng, monkeypatch):
     monkeypatch.setattr(linalg, "VECTOR_SOLVE_BLOCKS", {})
     assert diagonal_solves(monkeypatch, lambda: lower_solve(chol, rhs[:, 0])) == 1
     np.testing.assert_allclose(got, dual_weights(chol, fac, rhs[:, 0]), rtol=1e-10)
+
+
+def test_vector_solves_of_a_batch_take_the_batched_rule(x64, rng, monkeypatch):
+    """Vmapped over factors (as seeds are), a vector solve takes the backend's batched rule and
+    one system its single rule; vmapped over vectors against one factor, one solve against their
+    matrix. Each equals numpy's solve, inside a vmapped while_loop (the learner's jitter retry)
+    as well."""
+    from kdpp_jax.regression import dual_weights
+
+    monkeypatch.setattr(linalg, "VECTOR_SOLVE_BLOCKS",
+                        {jax.default_backend(): {"batched": ((1 << 62, 16),)}})
+    chols = np.stack([factor(rng, 70) for _ in range(3)])
+    bs = rng.normal(size=(3, 70))
+    want = np.stack([np.linalg.solve(chols[i].T, np.linalg.solve(chols[i], bs[i]))
+                     for i in range(3)])
+    one = np.stack([np.linalg.solve(chols[0], b) for b in bs])
+    lc, lb = jnp.asarray(chols), jnp.asarray(bs)
+
+    def two(l, b):
+        return lower_solve(l, lower_solve(l, b), transpose=True)
+
+    # 4 whole 16-row blocks and a short one: one batched solve for the whole blocks' inverses and
+    # one for the rest's, per solve; the single system, no rule: one solve each
+    assert primitive_count(jax.vmap(two), lc, lb) == 4
+    assert primitive_count(two, lc[0], lb[0]) == 2
+    assert primitive_count(jax.vmap(lower_solve, (None, 0)), lc[0], lb) == 1
+    np.testing.assert_allclose(jax.jit(jax.vmap(two))(lc, lb), want, rtol=1e-10)
+    np.testing.assert_allclose(jax.jit(jax.vmap(lower_solve, (None, 0)))(lc[0], lb), one,
+                               rtol=1e-10)
+
+    def in_loop(l, b):  # a data-dependent loop around the solve, vmapped: a batched predicate
+        def body(carry):
+            k, x = carry
+            return k + 1, two(l, b)
+        return jax.lax.while_loop(lambda c: c[0] < 1 + (b[0] > 0), body, (0, jnp.zeros_like(b)))[1]
+
+    np.testing.assert_allclose(jax.jit(jax.vmap(in_loop))(lc, lb), want, rtol=1e-10)
+    wd = jax.jit(jax.vmap(dual_weights))(lc, lc[::-1], lb)
+    np.testing.assert_allclose(
+        wd, [np.linalg.solve(chols[i].T, np.linalg.solve(chols[2 - i].T, np.linalg.solve(
+            chols[2 - i], bs[i]))) for i in range(3)], rtol=1e-9)
 
 
 @pytest.mark.parametrize("method, leaf", [("xla", 8), ("xla", 256), ("blocked", 16)])
@@ -329,7 +391,7 @@ def test_learner_with_blocked_solves_learns_the_same(x64, monkeypatch):
                         max_iterations=3, dictionary_capacity=96, chunk_size=32,
                         state_length_scale=1.0)
     states = {}
-    vector_blocks = {jax.default_backend(): ((1 << 62, 40),)}
+    vector_blocks = {jax.default_backend(): {"single": ((1 << 62, 40),)}}
     for name, solve, factor in (("xla", "xla", "xla"), ("blocked", "blocked", "blocked"),
                                 ("right_looking", "blocked", "right_looking"),
                                 ("vector blocks", "xla", "xla")):
@@ -348,6 +410,34 @@ def test_learner_with_blocked_solves_learns_the_same(x64, monkeypatch):
         states[name] = state
     for form in ("blocked", "right_looking", "vector blocks"):
         check_same_learning(learner, states["xla"], states[form])
+
+
+def test_seeds_vmapped_take_the_batched_vector_solves(x64, monkeypatch):
+    """The learner's iteration vmapped over seeds (as kdpp-train runs them on a GPU) takes the
+    batched rule of VECTOR_SOLVE_BLOCKS through its loops and switches, one seed the single rule:
+    each block-substitution solve of order 96 in 40-row blocks adds one solve (the short last
+    block's inverse) to its jaxpr's triangular solves. A fresh learner for each rule: JAX caches
+    the traces of a learner's loop bodies."""
+    from envs.arm import PlanarArm
+    from kdpp_jax.blocks import SEED_AXIS
+    from kdpp_jax.learner import LearnerConfig, make_learner
+    from kdpp_jax.train import stack_states
+
+    cfg = LearnerConfig(num_trajectories=4, steps_per_trajectory=12, test_steps=12,
+                        max_iterations=3, dictionary_capacity=96, chunk_size=32,
+                        state_length_scale=1.0)
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    counts = {}
+    for name in ("none", "batched", "single"):
+        rules = {} if name == "none" else {name: ((1 << 62, 40),)}
+        monkeypatch.setattr(linalg, "VECTOR_SOLVE_BLOCKS", {jax.default_backend(): rules})
+        learner = make_learner(PlanarArm(3), cfg, dtype=jnp.float64, num_block_sizes=1)
+        seeds = jax.vmap(learner.iteration, axis_name=SEED_AXIS)
+        counts[name] = (primitive_count(seeds, stack_states([learner.init()] * 2), keys),
+                        primitive_count(learner.iteration, learner.init(), keys[0]))
+    (vmapped, one) = counts["none"]
+    assert counts["batched"][0] > vmapped and counts["batched"][1] == one, counts
+    assert counts["single"][0] == vmapped and counts["single"][1] > one, counts
 
 
 def check_same_learning(learner, a, b):
