@@ -866,6 +866,56 @@ def _report_intractable(cfg: Config, out_dir: Path, label: str, error, resume: b
     return summary
 
 
+def default_compile_cache(environ=None) -> Path:
+    """Where ``kdpp-train`` keeps JAX's persistent compilation cache by default:
+    ``$XDG_CACHE_HOME/kdpp-jax/xla``, else ``~/.cache/kdpp-jax/xla``."""
+    environ = os.environ if environ is None else environ
+    base = environ.get("XDG_CACHE_HOME") or str(Path("~/.cache").expanduser())
+    return Path(base) / "kdpp-jax" / "xla"
+
+
+def compile_cache_dir(flag: str | None, off: bool, environ=None) -> str | None:
+    """The compilation cache ``kdpp-train`` uses: none with ``--no-compile-cache``, else the
+    ``--compile-cache`` directory, else ``JAX_COMPILATION_CACHE_DIR`` if set, else
+    :func:`default_compile_cache`.
+
+    Why on by default: most of a short run's wall time is the first iteration's compilation,
+    the same program every time a config is run again (other seeds, another output directory):
+    ``configs/arm4.toml`` for 2 iterations took 42.4 s from a cold cache and 14.2 s from a warm
+    one on the 2-core AMD EPYC; ten arm4 seeds' first iteration 101.7 s cold and 11.5 s warm on an
+    H200 (docs/performance.md, "The compilation cache"). The cache key is the compiled program,
+    its backend and flags, so a cached program is the one that would have been compiled."""
+    environ = os.environ if environ is None else environ
+    if off:
+        return None
+    if flag:
+        return str(Path(flag).expanduser())
+    return environ.get("JAX_COMPILATION_CACHE_DIR") or str(default_compile_cache(environ))
+
+
+def use_compile_cache(path: str | None) -> str | None:
+    """Points JAX's persistent compilation cache at ``path`` (None: off) before anything
+    compiles; a directory that cannot be made turns it off with a warning (the run goes on,
+    compiling as without a cache). Returns the directory in use, or None."""
+    import warnings
+
+    import jax
+
+    if path is not None:
+        try:
+            Path(path).mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            warnings.warn(f"compilation cache {path!r} cannot be made ({e.strerror}); "
+                          "compiling without one", RuntimeWarning, stacklevel=2)
+            path = None
+    if path is None:
+        jax.config.update("jax_enable_compilation_cache", False)
+        return None
+    jax.config.update("jax_enable_compilation_cache", True)
+    jax.config.update("jax_compilation_cache_dir", path)
+    return path
+
+
 def parse_args(argv):
     p = argparse.ArgumentParser(prog="kdpp-train", description="Train KDPP from a TOML config.")
     p.add_argument("config", nargs="?",
@@ -882,7 +932,15 @@ def parse_args(argv):
     p.add_argument("--checkpoint-every", type=int, default=1, metavar="N",
                    help="save the full learner state every N iterations (default 1; 0: only at "
                         "the end and on Ctrl-C)")
+    p.add_argument("--compile-cache", metavar="DIR",
+                   help="JAX's persistent compilation cache, so that running a config again "
+                        "skips most of the first iteration's compilation (default: "
+                        "$JAX_COMPILATION_CACHE_DIR, else ~/.cache/kdpp-jax/xla)")
+    p.add_argument("--no-compile-cache", action="store_true",
+                   help="compile without a persistent cache")
     args = p.parse_args(argv)
+    if args.compile_cache and args.no_compile_cache:
+        p.error("--compile-cache and --no-compile-cache exclude each other")
     if args.config is None and args.resume is None:
         p.error("the following arguments are required: config (or --resume DIR)")
     if args.resume is not None and args.out is not None and Path(args.out) != Path(args.resume):
@@ -912,6 +970,7 @@ def _config_from_run_dir(run_dir: Path, overrides) -> Config:
 
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
+    use_compile_cache(compile_cache_dir(args.compile_cache, args.no_compile_cache))
     overrides = list(args.set)
     if args.seeds is not None:
         overrides.append(f"run.seeds={args.seeds}")

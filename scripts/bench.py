@@ -1143,15 +1143,23 @@ def bench_scale(quick: bool) -> list[dict]:
 # ---------------------------------------------------------------------------------------------
 # end to end
 
+def e2e_command(config, seeds: int, out: Path, sets) -> list[str]:
+    """The ``kdpp-train`` command line of one e2e row: no checkpoints, no progress bar, and no
+    persistent compilation cache (kdpp-train's default keeps one), so that the first
+    iteration's figure is a compilation, not a cache hit of an earlier run."""
+    cmd = [sys.executable, "-m", "kdpp_jax.train", str(config), "--seeds", str(seeds), "--out",
+           str(out), "--quiet", "--checkpoint-every", "0", "--no-compile-cache"]
+    for s in sets:
+        cmd += ["--set", s]
+    return cmd
+
+
 def bench_e2e(configs, seeds_list, extra_sets, out_root: Path) -> list[dict]:
     rows = part_rows()
     for config in configs:
         for seeds in seeds_list:
             out = out_root / f"e2e-{Path(config).stem}-{seeds}"
-            cmd = [sys.executable, "-m", "kdpp_jax.train", config, "--seeds", str(seeds), "--out",
-                   str(out), "--quiet", "--checkpoint-every", "0"]
-            for s in extra_sets.get(Path(config).stem, []):
-                cmd += ["--set", s]
+            cmd = e2e_command(config, seeds, out, extra_sets.get(Path(config).stem, []))
             t0 = time.perf_counter()
             proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
             wall = time.perf_counter() - t0

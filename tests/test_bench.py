@@ -532,3 +532,18 @@ def test_profile_iteration_attributes_an_iteration_to_the_library(x64, tmp_path,
     assert os.environ["XLA_FLAGS"] == "--xla_gpu_enable_command_buffer=FUSION"
     with pytest.raises(SystemExit):
         pi.main([str(ROOT / "configs" / "arm4.toml"), "--seeds", "0"])
+
+
+def test_e2e_command_is_kdpp_train_without_a_compile_cache(tmp_path):
+    """bench.py's e2e rows run kdpp-train with a command line kdpp-train accepts, without the
+    persistent compilation cache (its first iteration must be a compilation) and with the row's
+    overrides."""
+    import bench
+
+    from kdpp_jax.train import parse_args
+
+    cmd = bench.e2e_command("configs/arm4.toml", 10, tmp_path / "o", ["kdpp.max_iterations=3"])
+    assert cmd[1:3] == ["-m", "kdpp_jax.train"]
+    args = parse_args(cmd[3:])
+    assert args.no_compile_cache and args.compile_cache is None
+    assert (args.seeds, args.checkpoint_every, args.set) == (10, 0, ["kdpp.max_iterations=3"])

@@ -119,10 +119,13 @@ def test_cli_end_to_end_subprocess(tmp_path):
     out = tmp_path / "run"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     proc = subprocess.run(
-        [sys.executable, "-m", "kdpp_jax.train", str(cfg), "--seeds", "2", "--out", str(out)],
-        capture_output=True, text=True, env=env, timeout=300,
+        [sys.executable, "-m", "kdpp_jax.train", str(cfg), "--seeds", "2", "--out", str(out),
+         "--compile-cache", str(tmp_path / "cache")],
+        capture_output=True, text=True, timeout=300,
+        env=dict(env, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0"),
     )
     assert proc.returncode == 0, proc.stderr
+    assert any((tmp_path / "cache").iterdir())  # the compiled programs kept for the next run
     assert "success" in proc.stdout and "[" in proc.stderr  # summary line and a progress bar
     summary = json.loads((out / "summary.json").read_text())
     for key in ("success_rate", "iterations_to_success", "dictionary_size", "wall_s"):
@@ -137,6 +140,36 @@ def test_cli_end_to_end_subprocess(tmp_path):
     np_sum = sum(rows[0]["trace_reward"])
     assert abs(np_sum - rows[0]["test_return"]) < 1e-6 * max(1.0, abs(np_sum))
     assert json.loads((out / "config.json").read_text())["env"]["num_joints"] == 2
+
+
+def test_compile_cache_directory_follows_flag_environment_default(tmp_path):
+    """--no-compile-cache, else --compile-cache, else JAX_COMPILATION_CACHE_DIR, else
+    $XDG_CACHE_HOME/kdpp-jax/xla (~/.cache without it); a directory that cannot be made turns
+    the cache off with a warning, and the run goes on."""
+    import jax
+
+    from kdpp_jax.train import compile_cache_dir, default_compile_cache, parse_args, use_compile_cache
+
+    env = {"JAX_COMPILATION_CACHE_DIR": "/j", "XDG_CACHE_HOME": "/x"}
+    assert compile_cache_dir("/f", False, env) == "/f"
+    assert compile_cache_dir(None, False, env) == "/j"
+    assert compile_cache_dir(None, False, {"XDG_CACHE_HOME": "/x"}) == "/x/kdpp-jax/xla"
+    assert compile_cache_dir(None, True, env) is None
+    assert default_compile_cache({}) == Path("~/.cache/kdpp-jax/xla").expanduser()
+    args = parse_args(["c.toml", "--compile-cache", "/f"])
+    assert (args.compile_cache, args.no_compile_cache) == ("/f", False)
+    with pytest.raises(SystemExit):
+        parse_args(["c.toml", "--compile-cache", "/f", "--no-compile-cache"])
+    before = jax.config.jax_compilation_cache_dir
+    try:
+        with pytest.warns(RuntimeWarning, match="cannot be made"):
+            assert use_compile_cache("/proc/kdpp-no-cache/xla") is None
+        assert not jax.config.jax_enable_compilation_cache
+        assert use_compile_cache(str(tmp_path / "c")) == str(tmp_path / "c")
+        assert (tmp_path / "c").is_dir() and jax.config.jax_enable_compilation_cache
+    finally:  # the session's cache, as conftest set it
+        jax.config.update("jax_enable_compilation_cache", True)
+        jax.config.update("jax_compilation_cache_dir", before)
 
 
 def test_float32_algorithm_runs_as_highest_on_the_cpu(tmp_path):
