@@ -881,7 +881,7 @@ def compile_cache_dir(flag: str | None, off: bool, environ=None) -> str | None:
 
     Why on by default: most of a short run's wall time is the first iteration's compilation,
     the same program every time a config is run again (other seeds, another output directory):
-    ``configs/arm4.toml`` for 2 iterations took 42.4 s from a cold cache and 14.2 s from a warm
+    ``configs/arm4.toml`` for 2 iterations took 21.6 s from a cold cache and 9.5 s from a warm
     one on the 2-core AMD EPYC; ten arm4 seeds' first iteration 101.7 s cold and 11.5 s warm on an
     H200 (docs/performance.md, "The compilation cache"). The cache key is the compiled program,
     its backend and flags, so a cached program is the one that would have been compiled."""
