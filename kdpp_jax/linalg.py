@@ -196,9 +196,7 @@ def vector_solve(chol, rhs, transpose: bool = False, precision=HIGHEST) -> jax.A
 
     @solve.def_vmap
     def solve_batch(axis_size, in_batched, l, b):
-        l_batched, b_batched = in_batched
-        if not (l_batched or b_batched):
-            return one(l, b, single), False
+        l_batched, b_batched = in_batched  # called with one of them batched, at least
         if not l_batched:  # one factor, n vectors: one solve against C x n
             return solve_triangular(l, b.T, lower=True, trans=trans).T, True
         if not b_batched:

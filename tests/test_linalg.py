@@ -377,26 +377,31 @@ def test_blocked_cholesky_fails_like_xla_and_jitter_recovers(x64, rng, monkeypat
                                    rtol=0, atol=1e-9 * np.abs(singular).max())
 
 
+def small_arm_learner(**forms):
+    """A float64 KDPP learner of a 3-DOF arm, dictionary capacity 96 as one block (the whole
+    capacity), 4 x 12 samples an iteration; ``forms``: make_learner's solve and factor."""
+    from envs.arm import PlanarArm
+    from kdpp_jax.learner import LearnerConfig, make_learner
+
+    cfg = LearnerConfig(num_trajectories=4, steps_per_trajectory=12, test_steps=12,
+                        max_iterations=3, dictionary_capacity=96, chunk_size=32,
+                        state_length_scale=1.0)
+    return make_learner(PlanarArm(3), cfg, dtype=jnp.float64, num_block_sizes=1, **forms)
+
+
 def test_learner_with_blocked_solves_learns_the_same(x64, monkeypatch):
     """Three iterations of a small arm with every wide solve and the system's Cholesky factor
     blocked (8 rows per block, so the factor of capacity 96 takes 12; the factor left-looking,
     and right-looking by products), or with the vector solves by diagonal-block inverses (the
     GPU's form; 40-row blocks: two and a short last one), repeat the one-call learner to
     rounding."""
-    from envs.arm import PlanarArm
-    from kdpp_jax.learner import LearnerConfig, make_learner
-
     monkeypatch.setattr(linalg, "SOLVE_BLOCK", 8)
-    cfg = LearnerConfig(num_trajectories=4, steps_per_trajectory=12, test_steps=12,
-                        max_iterations=3, dictionary_capacity=96, chunk_size=32,
-                        state_length_scale=1.0)
     states = {}
     vector_blocks = {jax.default_backend(): {"single": ((1 << 62, 40),)}}
     for name, solve, factor in (("xla", "xla", "xla"), ("blocked", "blocked", "blocked"),
                                 ("right_looking", "blocked", "right_looking"),
                                 ("vector blocks", "xla", "xla")):
-        learner = make_learner(PlanarArm(3), cfg, dtype=jnp.float64, solve=solve, factor=factor,
-                               num_block_sizes=1)  # the whole capacity: 12 blocks of 8
+        learner = small_arm_learner(solve=solve, factor=factor)  # 12 blocks of 8
         assert learner.block_sizes == (96,)
         step = jax.jit(learner.iteration)
         state = learner.init()
@@ -418,20 +423,15 @@ def test_seeds_vmapped_take_the_batched_vector_solves(x64, monkeypatch):
     each block-substitution solve of order 96 in 40-row blocks adds one solve (the short last
     block's inverse) to its jaxpr's triangular solves. A fresh learner for each rule: JAX caches
     the traces of a learner's loop bodies."""
-    from envs.arm import PlanarArm
     from kdpp_jax.blocks import SEED_AXIS
-    from kdpp_jax.learner import LearnerConfig, make_learner
     from kdpp_jax.train import stack_states
 
-    cfg = LearnerConfig(num_trajectories=4, steps_per_trajectory=12, test_steps=12,
-                        max_iterations=3, dictionary_capacity=96, chunk_size=32,
-                        state_length_scale=1.0)
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
     counts = {}
     for name in ("none", "batched", "single"):
         rules = {} if name == "none" else {name: ((1 << 62, 40),)}
         monkeypatch.setattr(linalg, "VECTOR_SOLVE_BLOCKS", {jax.default_backend(): rules})
-        learner = make_learner(PlanarArm(3), cfg, dtype=jnp.float64, num_block_sizes=1)
+        learner = small_arm_learner()
         seeds = jax.vmap(learner.iteration, axis_name=SEED_AXIS)
         counts[name] = (primitive_count(seeds, stack_states([learner.init()] * 2), keys),
                         primitive_count(learner.iteration, learner.init(), keys[0]))
