@@ -31,6 +31,8 @@ factors and the panel solves against them, or a right-looking one (``"right_look
 inverses, so that only the diagonal blocks are not matmuls. Why: with seeds vmapped, XLA
 factors a batch of large matrices, and a batched factorisation routine is built for small ones;
 the blocked forms make the batch a batched matmul. ``"xla"`` stays the default until a GPU says otherwise.
+:data:`BATCH_FORMS` can give a vmapped batch of systems another form than one system's (for the
+factor and for the products with a kept inverse; :func:`split_by_batching`), empty until measured.
 
 :func:`lower_inverse` forms ``L^-1`` itself (recursive halving, nearly all matmuls), so that the
 many solves of one float64 update against one factor become products with it
@@ -172,12 +174,37 @@ def block_substitution(chol, rhs, block: int, transpose: bool = False,
     return solve(chol, rhs, precision, block, diagonal_block_inverses(chol, block))
 
 
+def split_by_batching(single, batched, shared_first=None):
+    """``f(*arrays)`` that is ``single(*arrays)`` where nothing is vmapped and, vmapped over a
+    batch of any of its arguments, ``jax.vmap(batched)`` over all of them (the unbatched ones
+    broadcast), told apart by ``jax.custom_batching.custom_vmap``: a batch of seeds' systems may
+    want another form than one system (:data:`VECTOR_SOLVE_BLOCKS`, :data:`BATCH_FORMS`).
+    ``shared_first(first, *batched_rest)``, if given, is the batch's form where the first
+    argument is not batched (one factor against a batch of right-hand sides). One array out."""
+
+    @jax.custom_batching.custom_vmap
+    def f(*args):
+        return single(*args)
+
+    @f.def_vmap
+    def rule(axis_size, in_batched, *args):  # called with one argument batched, at least
+        if shared_first is not None and not in_batched[0]:
+            rest = [a if b else jnp.broadcast_to(a, (axis_size,) + a.shape)
+                    for a, b in zip(args[1:], in_batched[1:])]
+            return shared_first(args[0], *rest), True
+        args = [a if b else jnp.broadcast_to(a, (axis_size,) + a.shape)
+                for a, b in zip(args, in_batched)]
+        return jax.vmap(batched)(*args), True
+
+    return f
+
+
 def vector_solve(chol, rhs, transpose: bool = False, precision=HIGHEST) -> jax.Array:
     """``L^-1 b`` (``L^-T b`` with ``transpose``) for a lower ``L (C, C)`` and ``b (C,)``: one
     triangular solve, or :func:`block_substitution` where :func:`vector_solve_block` names a
     block, and, vmapped, the backend's rule for a batch: a batch of factors by the batched rule
-    (``jax.custom_batching.custom_vmap`` tells the two apart), one factor against a batch of
-    vectors as one solve against the matrix of them."""
+    (:func:`split_by_batching` tells the two apart), one factor against a batch of vectors as one
+    solve against the matrix of them."""
     c = chol.shape[0]
     single, batch = vector_solve_block(c), vector_solve_block(c, batched=True)
     trans = 1 if transpose else 0
@@ -189,21 +216,10 @@ def vector_solve(chol, rhs, transpose: bool = False, precision=HIGHEST) -> jax.A
 
     if single == batch:  # the same form either way: batched as JAX batches it
         return one(chol, rhs, single)
-
-    @jax.custom_batching.custom_vmap
-    def solve(l, b):
-        return one(l, b, single)
-
-    @solve.def_vmap
-    def solve_batch(axis_size, in_batched, l, b):
-        l_batched, b_batched = in_batched  # called with one of them batched, at least
-        if not l_batched:  # one factor, n vectors: one solve against C x n
-            return solve_triangular(l, b.T, lower=True, trans=trans).T, True
-        if not b_batched:
-            b = jnp.broadcast_to(b, (axis_size,) + b.shape)
-        return jax.vmap(lambda x, y: one(x, y, batch))(l, b), True
-
-    return solve(chol, rhs)
+    return split_by_batching(
+        lambda l, b: one(l, b, single), lambda l, b: one(l, b, batch),
+        shared_first=lambda l, b: solve_triangular(l, b.T, lower=True, trans=trans).T,
+    )(chol, rhs)
 
 
 def lower_solve(chol, rhs, precision=HIGHEST, method: str = "xla",
@@ -313,9 +329,23 @@ def lower_inverse_by_solve(chol, precision=HIGHEST, method: str = "xla") -> jax.
 INVERSE_PARTS = {"cpu": 4}
 
 
-def inverse_parts() -> int:
-    """:data:`INVERSE_PARTS` for the default backend (1 where it names none)."""
-    return INVERSE_PARTS.get(jax.default_backend(), 1)
+def inverse_parts(batched: bool = False) -> int:
+    """:data:`INVERSE_PARTS` for the default backend (1 where it names none), or, ``batched``,
+    :data:`BATCH_FORMS`' ``"inverse_parts"`` for a vmapped batch of inverses where it names one."""
+    single = INVERSE_PARTS.get(jax.default_backend(), 1)
+    return batch_form("inverse_parts", single) if batched else single
+
+
+#: forms a vmapped batch of systems (seeds) takes instead of one system's, per backend (none
+#: listed: the one system's form, batched as JAX batches it): ``"cholesky"``, a form of
+#: :data:`CHOLESKY_FORMS` for :func:`cholesky`'s ``"xla"`` form, and ``"inverse_parts"``, the
+#: row blocks of :func:`inverse_solve`'s products. Told apart by :func:`split_by_batching`.
+BATCH_FORMS: dict[str, dict] = {}
+
+
+def batch_form(name: str, default):
+    """:data:`BATCH_FORMS`' ``name`` on the default backend, else ``default``."""
+    return BATCH_FORMS.get(jax.default_backend(), {}).get(name, default)
 
 
 def lower_triangular_product(lower, rhs, precision=HIGHEST, parts: int = 4,
@@ -348,8 +378,13 @@ def inverse_solve(inv, rhs, precision=HIGHEST, transpose: bool = False,
     backend's), skipping the inverse's zero blocks; a vector by one matrix-vector product."""
     if rhs.ndim == 1:
         parts = 1
-    return lower_triangular_product(inv, rhs, precision,
-                                    inverse_parts() if parts is None else parts, transpose)
+    if parts is not None or inverse_parts() == inverse_parts(batched=True):
+        return lower_triangular_product(inv, rhs, precision,
+                                        inverse_parts() if parts is None else parts, transpose)
+    return split_by_batching(
+        lambda t, b: lower_triangular_product(t, b, precision, inverse_parts(), transpose),
+        lambda t, b: lower_triangular_product(t, b, precision, inverse_parts(True), transpose),
+    )(inv, rhs)
 
 
 def factor_solve(chol, rhs, precision=HIGHEST, method: str = "xla", transpose: bool = False,
@@ -489,9 +524,17 @@ def cholesky(matrix, precision=HIGHEST, method: str = "xla") -> jax.Array:
     if method == "in_place":
         return cholesky_in_place(matrix)
     if check_cholesky_form(method) == "xla":
-        # the lower triangle as it is: the learners' systems are symmetric up to rounding, and
-        # symmetrising first is one more C x C pass (0.13 ms of a 4096-slot update on an H200)
-        return jax.lax.linalg.cholesky(matrix, symmetrize_input=False)
+        batch = check_cholesky_form(batch_form("cholesky", "xla"))
+        if batch == "xla":
+            return xla_cholesky(matrix)
+        return split_by_batching(xla_cholesky, lambda m: cholesky(m, precision, batch))(matrix)
     if method == "right_looking":
         return right_looking_cholesky_by_products(matrix, SOLVE_BLOCK, precision)
     return blocked_cholesky(matrix, precision)
+
+
+def xla_cholesky(matrix) -> jax.Array:
+    """XLA's one Cholesky call on the lower triangle as it is: the learners' systems are
+    symmetric up to rounding, and symmetrising first is one more C x C pass (0.13 ms of a
+    4096-slot update on an H200)."""
+    return jax.lax.linalg.cholesky(matrix, symmetrize_input=False)

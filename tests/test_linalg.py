@@ -440,6 +440,72 @@ def test_seeds_vmapped_take_the_batched_vector_solves(x64, monkeypatch):
     assert counts["single"][0] == vmapped and counts["single"][1] > one, counts
 
 
+def test_batch_forms_split_a_batch_from_one_system(x64, rng, monkeypatch):
+    """BATCH_FORMS' Cholesky form and inverse-product row blocks apply to a vmapped batch of
+    systems only (one system keeps XLA's one call and one product), and both equal numpy's
+    factor and product, the batch's in a vmapped while_loop too (the jitter retry's)."""
+    monkeypatch.setattr(linalg, "SOLVE_BLOCK", 16)
+    monkeypatch.setattr(linalg, "BATCH_FORMS",
+                        {jax.default_backend(): {"cholesky": "blocked", "inverse_parts": 3}})
+    assert linalg.inverse_parts(batched=True) == 3
+    chols = np.stack([factor(rng, 70) for _ in range(3)])
+    spd = chols @ np.swapaxes(chols, 1, 2)
+    rhs = rng.normal(size=(3, 70, 5))
+    mats, tri, b = jnp.asarray(spd), jnp.asarray(chols), jnp.asarray(rhs)
+    chol = lambda m: linalg.cholesky(m)  # noqa: E731
+    assert primitive_count(chol, mats[0], name="cholesky") == 1
+    assert primitive_count(jax.vmap(chol), mats, name="cholesky") == 5  # 70 rows, 16 a block
+    np.testing.assert_allclose(jax.jit(jax.vmap(chol))(mats), chols, rtol=0, atol=1e-12)
+
+    def retried(m):  # a loop whose trip count differs per system, as the jitter retry's
+        def body(carry):
+            k, _ = carry
+            return k + 1, linalg.cholesky(m + 0.0 * k)
+        return jax.lax.while_loop(lambda c: c[0] < 1 + jnp.int32(m[0, 0] > spd[1, 0, 0]),
+                                  body, (jnp.int32(0), jnp.zeros_like(m)))[1]
+
+    np.testing.assert_allclose(jax.jit(jax.vmap(retried))(mats), chols, rtol=0, atol=1e-12)
+    prod = lambda t, x: linalg.inverse_solve(t, x)  # noqa: E731
+    single = primitive_count(prod, tri[0], b[0], name="dot_general")
+    assert single == linalg.inverse_parts()
+    assert primitive_count(jax.vmap(prod), tri, b, name="dot_general") == 3
+    want = chols @ rhs
+    np.testing.assert_allclose(jax.jit(jax.vmap(prod))(tri, b), want, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(jax.vmap(prod, (None, 0))(tri[0], b), chols[0] @ rhs,
+                               rtol=0, atol=1e-12)
+
+
+def test_seeds_vmapped_take_the_batch_forms(x64, monkeypatch):
+    """Two seeds of the learner vmapped with BATCH_FORMS' blocked Cholesky and inverse products
+    in parts (a learner with gram_inverse) learn what they learn without, and only the vmapped
+    iteration holds the blocked factorisation; one seed keeps XLA's one call."""
+    from kdpp_jax.blocks import SEED_AXIS
+    from kdpp_jax.train import stack_states
+
+    monkeypatch.setattr(linalg, "SOLVE_BLOCK", 32)
+    keys = [jax.random.split(jax.random.PRNGKey(t), 2) for t in range(3)]
+    out = {}
+    for name in ("none", "batch forms"):
+        forms = {"cholesky": "blocked", "inverse_parts": 2} if name != "none" else {}
+        monkeypatch.setattr(linalg, "BATCH_FORMS", {jax.default_backend(): forms})
+        learner = small_arm_learner(gram_inverse=True)
+        seeds = jax.vmap(learner.iteration, axis_name=SEED_AXIS)
+        state = stack_states([learner.init()] * 2)
+        counts = (primitive_count(seeds, state, keys[0], name="cholesky"),
+                  primitive_count(learner.iteration, learner.init(), keys[0][0], name="cholesky"))
+        step = jax.jit(seeds)
+        for k in keys:
+            state, metrics = step(state, k)
+            assert bool(jnp.all(metrics["solve_ok"]))
+        out[name] = counts, state
+    (vmapped, one), plain = out["none"]
+    (vmapped_forms, one_forms), formed = out["batch forms"]
+    assert vmapped_forms > vmapped and one_forms == one, (out["none"][0], out["batch forms"][0])
+    for i in range(2):
+        pick = lambda s: jax.tree_util.tree_map(lambda x: x[i], s)  # noqa: E731
+        check_same_learning(learner, pick(plain), pick(formed))
+
+
 def check_same_learning(learner, a, b):
     """Two learners' states after the same iterations: the same dictionary, ``P P^T`` and
     preferences (through ``learner``'s), up to rounding."""
