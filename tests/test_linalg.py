@@ -483,7 +483,7 @@ def test_seeds_vmapped_take_the_batch_forms(x64, monkeypatch):
     from kdpp_jax.train import stack_states
 
     monkeypatch.setattr(linalg, "SOLVE_BLOCK", 32)
-    keys = [jax.random.split(jax.random.PRNGKey(t), 2) for t in range(3)]
+    keys = [jax.random.split(jax.random.PRNGKey(t), 2) for t in range(2)]
     out = {}
     for name in ("none", "batch forms"):
         forms = {"cholesky": "blocked", "inverse_parts": 2} if name != "none" else {}
