@@ -188,13 +188,11 @@ def split_by_batching(single, batched, shared_first=None):
 
     @f.def_vmap
     def rule(axis_size, in_batched, *args):  # called with one argument batched, at least
+        spread = [a if b else jnp.broadcast_to(a, (axis_size,) + a.shape)
+                  for a, b in zip(args, in_batched)]
         if shared_first is not None and not in_batched[0]:
-            rest = [a if b else jnp.broadcast_to(a, (axis_size,) + a.shape)
-                    for a, b in zip(args[1:], in_batched[1:])]
-            return shared_first(args[0], *rest), True
-        args = [a if b else jnp.broadcast_to(a, (axis_size,) + a.shape)
-                for a, b in zip(args, in_batched)]
-        return jax.vmap(batched)(*args), True
+            return shared_first(args[0], *spread[1:]), True
+        return jax.vmap(batched)(*spread), True
 
     return f
 
@@ -378,13 +376,16 @@ def inverse_solve(inv, rhs, precision=HIGHEST, transpose: bool = False,
     backend's), skipping the inverse's zero blocks; a vector by one matrix-vector product."""
     if rhs.ndim == 1:
         parts = 1
-    if parts is not None or inverse_parts() == inverse_parts(batched=True):
-        return lower_triangular_product(inv, rhs, precision,
-                                        inverse_parts() if parts is None else parts, transpose)
-    return split_by_batching(
-        lambda t, b: lower_triangular_product(t, b, precision, inverse_parts(), transpose),
-        lambda t, b: lower_triangular_product(t, b, precision, inverse_parts(True), transpose),
-    )(inv, rhs)
+    single = inverse_parts() if parts is None else parts
+    batch = inverse_parts(batched=True) if parts is None else parts
+
+    def product(t, b, n):
+        return lower_triangular_product(t, b, precision, n, transpose)
+
+    if single == batch:
+        return product(inv, rhs, single)
+    return split_by_batching(lambda t, b: product(t, b, single),
+                             lambda t, b: product(t, b, batch))(inv, rhs)
 
 
 def factor_solve(chol, rhs, precision=HIGHEST, method: str = "xla", transpose: bool = False,
