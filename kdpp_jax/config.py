@@ -73,6 +73,11 @@ class RunConfig:
     #: run the whole learner in float64 (default; see README "Numerics": in float32 the whitened
     #: solve and the ALD test lose the accuracy the DPP recursion needs on CPU)
     x64: bool = True
+    #: keep XLA's Triton GEMM fusions in the compiled iteration on a GPU (XLA's default). Off by
+    #: default: without them the first iteration compiled 2-2.8x faster for 0-5% slower
+    #: iterations (one H200; kdpp_jax.train.STEP_COMPILER_OPTIONS, docs/performance.md "The
+    #: first compile"); a run of very many iterations may want them on. No effect on a CPU
+    triton_gemm: bool = False
     #: devices the samples and trajectories are split over (1: no sharding; 0: every visible
     #: device); ``kdpp.num_trajectories`` must be a multiple of it (see README "Many devices")
     devices: int = 1

@@ -124,20 +124,25 @@ def seed_batched(learner, fn, donate: bool = False):
     DPP/LSPI baselines' N x N temporaries are GBs per seed, and KDPP on a mesh spreads each seed's
     iteration over the devices. ``donate``: the stacked state passed in is donated (its buffers may
     hold the result; the caller must not use it again), so the mapped form needs no second copy
-    of every seed's state."""
+    of every seed's state. The program is compiled with the learner's ``compiler_options`` (XLA
+    options, e.g. :func:`step_compiler_options`, which :func:`build_learner` sets; none: XLA's
+    defaults)."""
+    import functools
+
     import jax
 
     from kdpp_jax.blocks import SEED_AXIS
 
-    donate_argnums = (0,) if donate else ()
+    jit = functools.partial(jax.jit, donate_argnums=(0,) if donate else (),
+                            compiler_options=getattr(learner, "compiler_options", None) or None)
     batching = getattr(learner, "seed_batching", "vmap")
     if batching == "sequential":  # one seed per program (kdpp-train's sub-runs)
-        return jax.jit(one_seed(fn), donate_argnums=donate_argnums)
+        return jit(one_seed(fn))
     if batching == "map":
-        return jax.jit(map_seeds_in_place(fn), donate_argnums=donate_argnums)
+        return jit(map_seeds_in_place(fn))
     # the axis name lets the leading-block switches pick one size for the batch
     # (kdpp_jax.blocks.on_leading_block)
-    return jax.jit(jax.vmap(fn, axis_name=SEED_AXIS), donate_argnums=donate_argnums)
+    return jit(jax.vmap(fn, axis_name=SEED_AXIS))
 
 
 def one_seed(fn):
@@ -357,18 +362,44 @@ def build_learner(cfg: Config):
                               f"{jax.default_backend()} ({reason})")
     name = cfg.algo.name
     if name == "kdpp":
-        return make_learner(build_env(cfg), cfg.kdpp, precision, dtype, mesh=build_mesh(cfg),
-                            solve=cfg.run.triangular_solve, factor=cfg.run.cholesky,
-                            num_block_sizes=cfg.algo.num_block_sizes,
-                            gram_block=cfg.run.gram_block, gram_inverse=cfg.run.gram_inverse)
-    from kdpp_jax.baselines import make_baseline
+        learner = make_learner(build_env(cfg), cfg.kdpp, precision, dtype, mesh=build_mesh(cfg),
+                               solve=cfg.run.triangular_solve, factor=cfg.run.cholesky,
+                               num_block_sizes=cfg.algo.num_block_sizes,
+                               gram_block=cfg.run.gram_block, gram_inverse=cfg.run.gram_inverse)
+    else:
+        from kdpp_jax.baselines import make_baseline
 
-    if build_mesh(cfg) is not None:
-        raise ConfigError(f"algo.name = {name!r} runs on one device; set run.devices = 1")
-    try:
-        return make_baseline(name, build_env(cfg), cfg.kdpp, cfg.algo, precision, dtype)
-    except ValueError as e:
-        raise ConfigError(f"algo.name = {name!r}: {e}") from None
+        if build_mesh(cfg) is not None:
+            raise ConfigError(f"algo.name = {name!r} runs on one device; set run.devices = 1")
+        try:
+            learner = make_baseline(name, build_env(cfg), cfg.kdpp, cfg.algo, precision, dtype)
+        except ValueError as e:
+            raise ConfigError(f"algo.name = {name!r}: {e}") from None
+    learner.compiler_options = step_compiler_options(cfg.run.triton_gemm)
+    return learner
+
+
+#: XLA options of the seed-batched iteration (:func:`seed_batched`) per backend, unless
+#: ``run.triton_gemm``. On a GPU XLA fuses matmuls with their neighbours into Triton kernels and
+#: autotunes each fusion's tiling while compiling; without those fusions (cuBLAS for every matmul)
+#: the first iteration compiled 2-2.8x faster and the later ones ran 0-5% slower, one NVIDIA H200
+#: (2026-12-24, jax 0.11.2; docs/performance.md, "The first compile"): configs/arm4.toml one seed
+#: 51.7 -> 26.9 s compile, 11.07 -> 11.33 ms an iteration; arm4 with run.gram_inverse 61.1 ->
+#: 22.0 s, 8.03 -> 8.23 ms, ten seeds 68.3 -> 24.3 s, 26.64 -> 27.85 ms; configs/hand.toml
+#: 85.9 -> 44.8 s, 3.67 -> 3.83 s. The compile saved pays for the slower iterations only after
+#: hundreds (the hand) to tens of thousands (the arm) of iterations; the configs run tens.
+STEP_COMPILER_OPTIONS = {"gpu": {"xla_gpu_enable_triton_gemm": False}}
+
+
+def step_compiler_options(triton_gemm: bool = False, backend: str | None = None) -> dict:
+    """The XLA compile options :func:`seed_batched` gives the iteration on ``backend`` (default:
+    jax's): :data:`STEP_COMPILER_OPTIONS`' entry, none with ``triton_gemm`` (XLA's default,
+    Triton GEMM fusions on)."""
+    import jax
+
+    if triton_gemm:
+        return {}
+    return dict(STEP_COMPILER_OPTIONS.get(backend or jax.default_backend(), {}))
 
 
 def build_mesh(cfg: Config):

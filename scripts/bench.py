@@ -980,8 +980,9 @@ def bench_dpp(quick: bool) -> list[dict]:
 
     rows = part_rows()
     for t_max in QUICK_DPP_ITERATIONS if quick else DPP_ITERATIONS:
-        cfg = LearnerConfig(num_trajectories=20, steps_per_trajectory=50, test_steps=50,
-                            max_iterations=t_max, chunk_size=256 if quick else 2048)
+        # quick: half the trajectories (500 samples an iteration; a smoke test's sizes)
+        cfg = LearnerConfig(num_trajectories=10 if quick else 20, steps_per_trajectory=50,
+                            test_steps=50, max_iterations=t_max, chunk_size=256 if quick else 2048)
         weights = {}
         blocks = 1 if quick else AlgoConfig().num_block_sizes  # quick: one branch to compile
         for form, algo in (("refactor", AlgoConfig(jitter_tries=0, num_block_sizes=blocks)),
@@ -1003,7 +1004,8 @@ def bench_dpp(quick: bool) -> list[dict]:
             new, m = step(state, jax.random.PRNGKey(1))
             weights[form] = np.asarray(new.weights)
             n = cfg.store_capacity
-            rows.append(dict(bench="dpp", capacity=n, stored_before=start,
+            rows.append(dict(bench="dpp", capacity=n, batch=cfg.samples_per_iteration,
+                             stored_before=start,
                              stored_after=int(m["samples"]), form=form, seconds=t,
                              first_call_s=first, xla_bytes=need,
                              xla_square_arrays=need / (n * n * 8) if need else None,

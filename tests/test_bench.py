@@ -283,7 +283,7 @@ def test_dpp_bench_rows(x64):
     assert [r["form"] for r in rows] == ["refactor", "kept factor"]
     ref, kept = rows
     assert ref["stored_before"] == kept["stored_before"] > 0
-    assert kept["stored_after"] == kept["stored_before"] + 1000
+    assert kept["batch"] == 500 and kept["stored_after"] == kept["stored_before"] + 500
     assert all(r["solve_ok"] and r["seconds"] > 0 for r in rows)
     assert kept["rel_diff_vs_refactor"] < 1e-8
     assert kept["speedup_vs_refactor"] == ref["seconds"] / kept["seconds"]

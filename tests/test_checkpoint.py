@@ -342,7 +342,9 @@ def test_sigterm_saves_like_sigint(tmp_path):
     assert not (out / "summary.json").exists()
 
 
-def test_checkpoint_every_zero_saves_only_the_end(tmp_path):
+def test_checkpoint_every_zero_saves_only_the_end(tmp_path, capsys):
+    from kdpp_jax.train import main
+
     cfg = write(tmp_path, TINY6)
     out = tmp_path / "run"
     # 2 seeds, as the other runs here: the same program, so it comes from the compilation cache
@@ -352,8 +354,9 @@ def test_checkpoint_every_zero_saves_only_the_end(tmp_path):
     names = sorted(p.name for p in out.glob("ckpt-*.npz"))
     done = json.loads((out / "summary.json").read_text())["iterations_run"]
     assert names == [f"ckpt-{done:05d}.npz"]
-    code, text = run([cfg, "--out", out, "--checkpoint-every", -1], out, "bad.log")
-    assert code == 2 and "--checkpoint-every must be >= 0" in text
+    # refused before anything runs: in this process (a subprocess would only add jax's start)
+    assert main([str(cfg), "--out", str(out), "--checkpoint-every", "-1"]) == 2
+    assert "--checkpoint-every must be >= 0" in capsys.readouterr().err
 
 
 def test_digest_hashes_the_array_bytes_without_copying_them():

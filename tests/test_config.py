@@ -225,3 +225,44 @@ def test_explore_schedule_is_for_the_dpp_learners_only(tmp_path):
         cfg = load_config(write(tmp_path, TINY), ["kdpp.explore_schedule='per_update'",
                                                   f"algo.name='{algo}'"])
         assert cfg.kdpp.explore_schedule == "per_update"
+
+
+def test_triton_gemm_off_reaches_the_compiled_iteration_on_a_gpu_only(tmp_path, monkeypatch):
+    """``run.triton_gemm``: kdpp-train's learner carries the backend's STEP_COMPILER_OPTIONS
+    (a GPU: Triton GEMM fusions off) unless the key is true, and seed_batched compiles the
+    iteration with them: an option XLA does not know fails the program, the real one compiles
+    on this CPU too and changes nothing here."""
+    import types
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import kdpp_jax.train as train
+
+    off = {"xla_gpu_enable_triton_gemm": False}
+    assert train.step_compiler_options(False, "gpu") == off
+    assert train.step_compiler_options(True, "gpu") == {}
+    assert train.step_compiler_options(False, "cpu") == {}
+    cfg = write(tmp_path, TINY)
+    assert train.build_learner(load_config(cfg)).compiler_options == train.step_compiler_options()
+    monkeypatch.setitem(train.STEP_COMPILER_OPTIONS, jax.default_backend(), off)
+    assert train.build_learner(load_config(cfg)).compiler_options == off
+    assert train.build_learner(load_config(cfg, ["run.triton_gemm=true"])).compiler_options == {}
+    assert train.build_learner(load_config(cfg, ["algo.name=dpp"])).compiler_options == off
+
+    def step(state, key):  # a seed's "iteration": one matmul
+        return state @ state.T, {"trace": jnp.trace(state)}
+
+    x = jnp.asarray(np.random.default_rng(0).normal(size=(2, 8, 8)))
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    out = {}
+    for name, options in (("none", None), ("off", off), ("unknown", {"xla_no_such_option": 1})):
+        learner = types.SimpleNamespace(compiler_options=options, seed_batching="vmap")
+        program = train.seed_batched(learner, step)
+        if name == "unknown":
+            with pytest.raises(Exception, match="xla_no_such_option"):
+                program(x, keys)
+        else:
+            out[name] = jax.device_get(program(x, keys))
+    np.testing.assert_array_equal(out["off"][0], out["none"][0])

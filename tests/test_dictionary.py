@@ -39,9 +39,19 @@ def candidates(rng, n=150):
     return s, a
 
 
-@pytest.mark.parametrize("block, inner, group", [(32, "xla", 1), (4, "xla", 1), (8, "interpret", 1),
-                                                 (4, "xla", 4), (8, "xla", 3), (32, "xla", 4)])
-def test_growth_matches_sequential_reference(x64, rng, maybe_jit, block, inner, group):
+# every form jitted, as the learner runs it; two also eagerly (plain Python around the same lax
+# loops, which catches Python-side control flow on traced values; eager dispatch took 6-10 s a
+# form on 2 cores, the jitted forms under 3 s)
+GROWTH_FORMS = [(32, "xla", 1), (4, "xla", 1), (8, "interpret", 1), (4, "xla", 4), (8, "xla", 3),
+                (32, "xla", 4)]
+
+
+@pytest.mark.parametrize("jitted, block, inner, group",
+                         [(True, *f) for f in GROWTH_FORMS]
+                         + [(False, 4, "xla", 1), (False, 8, "interpret", 1)],
+                         ids=lambda v: {True: "jit", False: "nojit"}.get(v) if isinstance(v, bool)
+                         else None)
+def test_growth_matches_sequential_reference(x64, rng, jitted, block, inner, group):
     """Exact in-order ALD whatever the block size and the blocks per loop step (``group``: the
     steps past the survivors run on offers that are not there); ``interpret`` runs the GPU
     kernel's code."""
@@ -49,7 +59,8 @@ def test_growth_matches_sequential_reference(x64, rng, maybe_jit, block, inner, 
     want, _ = np_grow(s, a, 1e-3, 1e-8, 1000)
     assert 20 < len(want) < len(s)  # a non-trivial selection
     d = empty_dictionary(200, 3, 2, jnp.float64)
-    grow = maybe_jit(functools.partial(grow_dictionary, block=block, inner=inner, group=group))
+    grow = functools.partial(grow_dictionary, block=block, inner=inner, group=group)
+    grow = jax.jit(grow) if jitted else grow
     d, info = grow(d, s, a, jnp.ones(len(s), bool), PARAMS, 1e-3, 1e-8)
     assert int(d.count) == len(want) == int(info.added)
     np.testing.assert_allclose(d.states[: len(want)], s[want])
@@ -81,12 +92,13 @@ def test_growth_prefilter_on_the_leading_block_equals_the_whole_capacity(x64, rn
     from kdpp_jax.linalg import extend_lower_inverse
 
     s, a = candidates(rng, 200)
-    sizes = (16, 30, 48, 64, 128, 200)  # starts 0, 30 (a size exactly), 56, 74 here
+    sizes = (16, 30, 48, 64, 128, 200)  # starts 0, 30 (a size exactly), 56, 68 here
     whole = blocks = kept = empty_dictionary(200, 3, 2, jnp.float64)
     inv = jnp.eye(200)
     grow = jax.jit(grow_dictionary, static_argnames=("block_sizes",))
     starts = []
-    for part in (slice(0, 30), slice(30, 60), slice(60, 110), slice(110, None)):
+    # batches of one size: each form of the growth compiles once
+    for part in (slice(0, 30), slice(30, 60), slice(60, 90), slice(90, 120)):
         ok = jnp.ones(len(s[part]), bool)
         starts.append(int(blocks.count))
         whole, _ = grow(whole, s[part], a[part], ok, PARAMS, 1e-3, 1e-8)

@@ -1,5 +1,7 @@
 """``P P^T`` kept across iterations (kdpp_jax.gram) equals the recomputation from scratch."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -70,7 +72,10 @@ def test_extended_gram_matches_recomputation(x64, rng, capacity, block, inverse)
     assert int(d.count) == capacity or capacity == 120
 
 
+@functools.lru_cache(maxsize=None)
 def _learner_after_iterations(gram_block, iterations=4, gram_inverse=False):
+    """The learner and its state after ``iterations`` (kept: several tests read the same runs,
+    and the states are immutable arrays)."""
     from envs.arm import PlanarArm
     from kdpp_jax.learner import LearnerConfig, make_learner
 

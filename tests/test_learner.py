@@ -75,29 +75,29 @@ def test_learner_takes_the_task_space_observation():
     assert all(bool(x["targets_finite"]) and bool(x["solve_ok"]) for x in metrics)
 
 
+@functools.lru_cache(maxsize=None)
+def whole_capacity_run(capacity, dtype):
+    """Three iterations of SMALL at ``capacity``, solved on the whole capacity (one leading
+    block): the learner, its state and metrics (kept: two tests compare against the same run)."""
+    dt = jnp.dtype(dtype)
+    with jax.enable_x64(dt == jnp.float64):
+        learner = make_learner(PlanarArm(2), LearnerConfig(**dict(
+            SMALL, max_iterations=3, dictionary_capacity=capacity)), dtype=dt, num_block_sizes=1)
+        assert learner.block_sizes == (capacity,)
+        return (learner, *run(learner, 3))
+
+
 def test_capacity_does_not_change_learning(x64):
     """Padding never changes a result: the same run at two dictionary capacities, each solved on
     its whole capacity (one leading block: the padding itself is what differs)."""
-    cfg = dict(SMALL, max_iterations=3)
-
-    def learner_for(capacity):
-        return make_learner(PlanarArm(2), LearnerConfig(**dict(cfg, dictionary_capacity=capacity)),
-                            dtype=jnp.float64, num_block_sizes=1)
-
-    results = []
-    for capacity in (128, 320):
-        learner = learner_for(capacity)
-        assert learner.block_sizes == (capacity,)
-        state, metrics = run(learner, 3)
-        results.append((state, metrics))
-    (s1, m1), (s2, m2) = results
+    (l1, s1, m1), (l2, s2, m2) = (whole_capacity_run(c, "float64") for c in (128, 256))
     m = int(s1.dictionary.count)
     assert m == int(s2.dictionary.count) < 128
     np.testing.assert_allclose(s1.gram[:m, :m], s2.gram[:m, :m], rtol=1e-12, atol=1e-12)
     # the preferences on the stored states (alpha itself is ill-conditioned: ~1e-6 apart)
     obs = s1.samples.obs[: int(s1.samples.count)]
-    psi = [learner_for(c).preferences_fn(s.dictionary, s.alpha, s.hyper.kernel)(obs)
-           for c, s in ((128, s1), (320, s2))]
+    psi = [lr.preferences_fn(s.dictionary, s.alpha, s.hyper.kernel)(obs)
+           for lr, s in ((l1, s1), (l2, s2))]
     np.testing.assert_allclose(psi[0], psi[1], rtol=1e-7, atol=1e-7 * float(jnp.abs(psi[1]).max()))
     for a, b in zip(m1, m2):
         np.testing.assert_allclose(a["test_return"], b["test_return"], rtol=1e-9)
@@ -110,10 +110,8 @@ def test_regression_on_the_leading_block_equals_the_whole_capacity(dtype):
     through several block sizes; alpha and P P^T past the block are zero."""
     cfg = LearnerConfig(**dict(SMALL, max_iterations=3))
     dt = jnp.dtype(dtype)
+    whole, s1, m1 = whole_capacity_run(256, dtype)
     with jax.enable_x64(dt == jnp.float64):
-        whole = make_learner(PlanarArm(2), cfg, dtype=dt, num_block_sizes=1)
-        assert whole.block_sizes == (256,)
-        s1, m1 = run(whole, 3)
         counts = [int(m["dictionary_size"]) for m in m1]
         # set here, not left to the platform (the whole capacity where seeds are vmapped): each
         # regression on its own block, the first with no padding slot, the others with 3 and 1

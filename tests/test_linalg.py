@@ -391,29 +391,29 @@ def small_arm_learner(**forms):
 
 def test_learner_with_blocked_solves_learns_the_same(x64, monkeypatch):
     """Three iterations of a small arm with every wide solve and the system's Cholesky factor
-    blocked (8 rows per block, so the factor of capacity 96 takes 12; the factor left-looking,
-    and right-looking by products), or with the vector solves by diagonal-block inverses (the
-    GPU's form; 40-row blocks: two and a short last one), repeat the one-call learner to
-    rounding."""
+    blocked (8 rows per block, so the factor of capacity 96 takes 12; the factor left-looking),
+    or with the factor right-looking by products and the vector solves by diagonal-block inverses
+    (the GPU's form; 40-row blocks: two and a short last one), repeat the one-call learner to
+    rounding. (The two forms of the second run share a learner: one compilation fewer; each
+    form's own factor or solve is checked against numpy in this module.)"""
     monkeypatch.setattr(linalg, "SOLVE_BLOCK", 8)
     states = {}
     vector_blocks = {jax.default_backend(): {"single": ((1 << 62, 40),)}}
     for name, solve, factor in (("xla", "xla", "xla"), ("blocked", "blocked", "blocked"),
-                                ("right_looking", "blocked", "right_looking"),
-                                ("vector blocks", "xla", "xla")):
+                                ("right_looking, vector blocks", "xla", "right_looking")):
         learner = small_arm_learner(solve=solve, factor=factor)  # 12 blocks of 8
         assert learner.block_sizes == (96,)
         step = jax.jit(learner.iteration)
         state = learner.init()
         with monkeypatch.context() as m:
-            if name == "vector blocks":
+            if "vector blocks" in name:
                 m.setattr(linalg, "VECTOR_SOLVE_BLOCKS", vector_blocks)
                 assert linalg.vector_solve_block(96) == 40
             for t in range(3):
                 state, metrics = step(state, jax.random.PRNGKey(t))
                 assert bool(metrics["solve_ok"])
         states[name] = state
-    for form in ("blocked", "right_looking", "vector blocks"):
+    for form in ("blocked", "right_looking, vector blocks"):
         check_same_learning(learner, states["xla"], states[form])
 
 

@@ -18,14 +18,16 @@ SCRIPT = ROOT / "scripts" / "reproduce.py"
 BEGIN, END = "<!-- reproduce:begin -->", "<!-- reproduce:end -->"
 TITLE = "## The arm: Section IV reproduction"
 LABEL = {"kdpp": "KDPP", "klspi": "KLSPI", "dpp": "DPP", "lspi": "LSPI"}
-# One learner that runs (KDPP) and two that stop as intractable (DPP, LSPI). KLSPI runs through
+# One learner that runs (KDPP) and one that stops as intractable (DPP). KLSPI runs through
 # kdpp-train exactly as KDPP does (tests/test_baselines.py runs it end to end); in this grid it
-# would only add a compilation, about 15 s on 2 cores.
-ALGOS = ["kdpp", "dpp", "lspi"]
+# would only add a compilation, about 15 s on 2 cores. LSPI stops as intractable by DPP's path
+# (its own report: test_baselines.py::test_kdpp_train_reports_intractable_and_bad_names); here it
+# would only add two processes, about 6 s.
+ALGOS = ["kdpp", "dpp"]
 # 2 iterations of 5-step trajectories. A capacity of 64 is below the 20 x 5 samples one arm4
 # iteration adds but above arm10_10x50's 10 x 5, so arm4 fails in kdpp-train's config check and
-# arm10_10x50 runs: a failure that comes first in the grid and must not stop it. DPP and LSPI get
-# a memory limit they exceed, so they stop as intractable, in about a second.
+# arm10_10x50 runs: a failure that comes first in the grid and must not stop it. DPP gets a
+# memory limit it exceeds, so it stops as intractable, in about a second.
 TINY = ["--seeds", "2", "--set", "kdpp.max_iterations=2", "--set", "kdpp.steps_per_trajectory=5",
         "--set", "kdpp.test_steps=5", "--set", "kdpp.dictionary_capacity=64",
         "--set", "kdpp.chunk_size=64", "--set", "algo.max_dual_gb=1e-6"]
@@ -124,14 +126,14 @@ def test_reproduce_grid(tmp_path):
         summary = json.loads((run / "summary.json").read_text())
         check_row(rows[LABEL[algo]], summary, run / "metrics.jsonl")
         row = grid[("arm10_10x50", algo)]
-        if algo in ("dpp", "lspi"):
+        if algo == "dpp":
             assert row["status"] == summary["status"] == "intractable"
         else:
             assert row["status"] == "ok" and row["seeds"] == summary["seeds"] == 2
             assert row["dictionary_size_mean"] == pytest.approx(np.mean(summary["dictionary_size"]))
             assert row["s_per_iteration"] == summary["wall_s_per_iteration"]
     assert grid[("arm4", "kdpp")]["status"] == "failed"
-    assert rows["KLSPI"][1] == "not run"  # left out of this grid, and the table says so
+    assert rows["KLSPI"][1] == rows["LSPI"][1] == "not run"  # left out: the table says so
     assert is_png(docs / "repro_learning_curves.png") and is_png(docs / "repro_dictionary_size.png")
 
     # a person's note survives; a second report replaces the block instead of adding one
