@@ -76,7 +76,7 @@ class RunConfig:
     #: keep XLA's Triton GEMM fusions in the compiled iteration on a GPU (XLA's default). Off by
     #: default: without them the first iteration compiled 2-2.8x faster for 0-5% slower
     #: iterations (one H200; kdpp_jax.train.STEP_COMPILER_OPTIONS, docs/performance.md "The
-    #: first compile"); a run of very many iterations may want them on. No effect on a CPU
+    #: compilation cache"); a run of very many iterations may want them on. No effect on a CPU
     triton_gemm: bool = False
     #: devices the samples and trajectories are split over (1: no sharding; 0: every visible
     #: device); ``kdpp.num_trajectories`` must be a multiple of it (see README "Many devices")
