@@ -709,6 +709,8 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
         "samples_dropped": [int(x) for x in final.dropped_samples],
         "numerical_faults": faults,
         "device": device_description(),
+        # the XLA options the iteration was compiled with (STEP_COMPILER_OPTIONS; none on a CPU)
+        "compiler_options": dict(getattr(learner, "compiler_options", None) or {}),
         **run_peak_memory(pieces + [this_piece()]),
     }
     _write_atomic(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")

@@ -1249,7 +1249,8 @@ def bench_seeds(configs, seeds_list, iterations: int, extra_sets) -> list[dict]:
                 batching=batching, first_iteration_s=times[0],
                 median_iteration_s=float(np.median(times[1:])) if iterations > 1 else times[0],
                 iteration_s=times, dictionary_size=np.asarray(metrics["dictionary_size"]).tolist(),
-                samples=np.asarray(metrics["samples"]).tolist()))
+                samples=np.asarray(metrics["samples"]).tolist(),
+                compiler_options=dict(getattr(learner, "compiler_options", None) or {})))
             print(f"  seeds {config} K={k}: median {rows[-1]['median_iteration_s']:.4f} s/it",
                   file=sys.stderr, flush=True)
         base = [r for r in rows if r["config"] == Path(config).stem and r["seeds"] == seeds_list[0]]

@@ -131,6 +131,7 @@ def test_cli_end_to_end_subprocess(tmp_path):
     for key in ("success_rate", "iterations_to_success", "dictionary_size", "wall_s"):
         assert key in summary
     assert len(summary["iterations_to_success"]) == 2 and len(summary["dictionary_size"]) == 2
+    assert summary["compiler_options"] == {}  # the CPU's STEP_COMPILER_OPTIONS: none
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert {r["seed"] for r in rows} == {0, 1}
     for key in ("test_return", "final_reward", "dictionary_size", "samples", "wall_s"):
