@@ -74,7 +74,7 @@ class RunConfig:
     #: solve and the ALD test lose the accuracy the DPP recursion needs on CPU)
     x64: bool = True
     #: keep XLA's Triton GEMM fusions in the compiled iteration on a GPU (XLA's default). Off by
-    #: default: without them the first iteration compiled 2-2.8x faster for 0-5% slower
+    #: default: without them the first iteration compiled 1.9-2.8x faster for 0-5% slower
     #: iterations (one H200; kdpp_jax.train.STEP_COMPILER_OPTIONS, docs/performance.md "The
     #: compilation cache"); a run of very many iterations may want them on. No effect on a CPU
     triton_gemm: bool = False

@@ -382,12 +382,15 @@ def build_learner(cfg: Config):
 #: XLA options of the seed-batched iteration (:func:`seed_batched`) per backend, unless
 #: ``run.triton_gemm``. On a GPU XLA fuses matmuls with their neighbours into Triton kernels and
 #: autotunes each fusion's tiling while compiling; without those fusions (cuBLAS for every matmul)
-#: the first iteration compiled 2-2.8x faster and the later ones ran 0-5% slower, one NVIDIA H200
+#: the first iteration compiled 1.9-2.8x faster and the later ones ran 0-5% slower, one NVIDIA H200
 #: (2026-12-24, jax 0.11.2; docs/performance.md, "The compilation cache"): configs/arm4.toml one
 #: seed 51.7 -> 26.9 s compile, 11.07 -> 11.33 ms an iteration; arm4 with run.gram_inverse 61.1
 #: -> 22.0 s, 8.03 -> 8.23 ms, ten seeds 68.3 -> 24.3 s, 26.64 -> 27.85 ms; configs/hand.toml
 #: 85.9 -> 44.8 s, 3.67 -> 3.83 s. The compile saved pays for the slower iterations only after
-#: hundreds (the hand) to tens of thousands (the arm) of iterations; the configs run tens.
+#: about 250 iterations (the hand) to 4e4 (ten arm4 seeds) and 1e5 or more (one); the configs run
+#: tens. An option XLA does not know fails the compilation (tested): should a jaxlib rename or
+#: drop this one, every GPU run would stop at its first iteration, and ``run.triton_gemm = true``
+#: (no options) is the way round until this entry is mended.
 STEP_COMPILER_OPTIONS = {"gpu": {"xla_gpu_enable_triton_gemm": False}}
 
 

@@ -85,6 +85,15 @@ def maybe_jit(request):
 
 
 @pytest.fixture
+def restore_x64():
+    """kdpp-train (and its build_learner) turns float64 on for the whole process; put the flag
+    back afterwards."""
+    before = jax.config.read("jax_enable_x64")
+    yield
+    jax.config.update("jax_enable_x64", before)
+
+
+@pytest.fixture
 def x64():
     """Enables float64 for the duration of a test (numerical references)."""
     with enable_x64():

@@ -1037,14 +1037,6 @@ def test_baseline_states_checkpoint_round_trip(tmp_path, x64):
             np.testing.assert_array_equal(x, y)
 
 
-@pytest.fixture
-def restore_x64():
-    """kdpp-train turns float64 on for the whole process; put the flag back afterwards."""
-    before = jax.config.read("jax_enable_x64")
-    yield
-    jax.config.update("jax_enable_x64", before)
-
-
 @pytest.mark.parametrize("name", ["dpp", "klspi"])
 def test_kdpp_train_runs_a_baseline(tmp_path, capsys, restore_x64, baseline_runs, name):
     """kdpp-train with algo.name set: 2 seeds (lax.map for DPP, vmap for KLSPI), summary with algo

@@ -221,6 +221,8 @@ def test_seeds_bench_runs_every_seed_the_same_iterations(tmp_path):
 
     import bench
 
+    from kdpp_jax.train import step_compiler_options
+
     cfg = tmp_path / "tiny.toml"
     cfg.write_text(TINY_TOML)
     # 3 iterations of a config with max_iterations = 2: the store is made room for all of them
@@ -232,7 +234,7 @@ def test_seeds_bench_runs_every_seed_the_same_iterations(tmp_path):
         assert r["samples"] == [3 * 3 * 8] * r["seeds"]
         assert len(r["dictionary_size"]) == r["seeds"]
         assert all(0 < m <= 64 for m in r["dictionary_size"])
-        assert r["compiler_options"] == {}  # as kdpp-train compiles it on a CPU
+        assert r["compiler_options"] == step_compiler_options()  # as kdpp-train compiles it
     assert rows[0]["cost_vs_first"] == 1.0
     assert rows[1]["cost_vs_first"] == rows[1]["median_iteration_s"] / rows[0]["median_iteration_s"]
 

@@ -10,7 +10,7 @@ import pytest
 
 from conftest import TINY_TOML
 from kdpp_jax.config import ConfigError, load_config, parse_override
-from kdpp_jax.train import main
+from kdpp_jax.train import main, step_compiler_options
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -131,7 +131,7 @@ def test_cli_end_to_end_subprocess(tmp_path):
     for key in ("success_rate", "iterations_to_success", "dictionary_size", "wall_s"):
         assert key in summary
     assert len(summary["iterations_to_success"]) == 2 and len(summary["dictionary_size"]) == 2
-    assert summary["compiler_options"] == {}  # the CPU's STEP_COMPILER_OPTIONS: none
+    assert summary["compiler_options"] == step_compiler_options()  # the CPU's: none
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert {r["seed"] for r in rows} == {0, 1}
     for key in ("test_return", "final_reward", "dictionary_size", "samples", "wall_s"):
@@ -228,7 +228,8 @@ def test_explore_schedule_is_for_the_dpp_learners_only(tmp_path):
         assert cfg.kdpp.explore_schedule == "per_update"
 
 
-def test_triton_gemm_off_reaches_the_compiled_iteration_on_a_gpu_only(tmp_path, monkeypatch):
+def test_triton_gemm_off_reaches_the_compiled_iteration_on_a_gpu_only(tmp_path, monkeypatch,
+                                                                      restore_x64):
     """``run.triton_gemm``: kdpp-train's learner carries the backend's STEP_COMPILER_OPTIONS
     (a GPU: Triton GEMM fusions off) unless the key is true, and seed_batched compiles the
     iteration with them: an option XLA does not know fails the program, the real one compiles
@@ -267,3 +268,8 @@ def test_triton_gemm_off_reaches_the_compiled_iteration_on_a_gpu_only(tmp_path, 
         else:
             out[name] = jax.device_get(program(x, keys))
     np.testing.assert_array_equal(out["off"][0], out["none"][0])
+    # kdpp-train's step compiled ahead of its first call (run_batched's memory_limit) keeps them
+    learner = types.SimpleNamespace(compiler_options={"xla_no_such_option": 1},
+                                    seed_batching="vmap", iteration=step)
+    with pytest.raises(Exception, match="xla_no_such_option"):
+        train.iteration_step(learner, 1).lower(x[:1], keys[:1], jnp.ones(1, bool)).compile()

@@ -39,9 +39,9 @@ def candidates(rng, n=150):
     return s, a
 
 
-# every form jitted, as the learner runs it; two also eagerly (plain Python around the same lax
-# loops, which catches Python-side control flow on traced values; eager dispatch took 6-10 s a
-# form on 2 cores, the jitted forms under 3 s)
+# every form jitted, as the learner runs it; two also eagerly, as a caller outside jit runs it
+# (the Python around the lax loops on concrete arrays; eager dispatch took 6-10 s a form on 2
+# cores, the jitted forms under 3 s)
 GROWTH_FORMS = [(32, "xla", 1), (4, "xla", 1), (8, "interpret", 1), (4, "xla", 4), (8, "xla", 3),
                 (32, "xla", 4)]
 

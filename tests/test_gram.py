@@ -75,7 +75,8 @@ def test_extended_gram_matches_recomputation(x64, rng, capacity, block, inverse)
 @functools.lru_cache(maxsize=None)
 def _learner_after_iterations(gram_block, iterations=4, gram_inverse=False):
     """The learner and its state after ``iterations`` (kept: several tests read the same runs,
-    and the states are immutable arrays)."""
+    and the states are immutable arrays). The key is the arguments alone: a run under a
+    monkeypatch (the gram_inverse one, MIN_BLOCKED_CAPACITY) must have one caller."""
     from envs.arm import PlanarArm
     from kdpp_jax.learner import LearnerConfig, make_learner
 

@@ -394,8 +394,8 @@ def test_learner_with_blocked_solves_learns_the_same(x64, monkeypatch):
     blocked (8 rows per block, so the factor of capacity 96 takes 12; the factor left-looking),
     or with the factor right-looking by products and the vector solves by diagonal-block inverses
     (the GPU's form; 40-row blocks: two and a short last one), repeat the one-call learner to
-    rounding. (The two forms of the second run share a learner: one compilation fewer; each
-    form's own factor or solve is checked against numpy in this module.)"""
+    rounding. (The two forms of the last run share a learner: one compilation fewer; each form's
+    own factor or solve is checked against numpy in this module.)"""
     monkeypatch.setattr(linalg, "SOLVE_BLOCK", 8)
     states = {}
     vector_blocks = {jax.default_backend(): {"single": ((1 << 62, 40),)}}
