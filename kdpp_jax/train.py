@@ -134,7 +134,7 @@ def seed_batched(learner, fn, donate: bool = False):
     from kdpp_jax.blocks import SEED_AXIS
 
     jit = functools.partial(jax.jit, donate_argnums=(0,) if donate else (),
-                            compiler_options=getattr(learner, "compiler_options", None) or None)
+                            compiler_options=compiler_options_of(learner) or None)
     batching = getattr(learner, "seed_batching", "vmap")
     if batching == "sequential":  # one seed per program (kdpp-train's sub-runs)
         return jit(one_seed(fn))
@@ -403,6 +403,12 @@ def step_compiler_options(triton_gemm: bool = False, backend: str | None = None)
     if triton_gemm:
         return {}
     return dict(STEP_COMPILER_OPTIONS.get(backend or jax.default_backend(), {}))
+
+
+def compiler_options_of(learner) -> dict:
+    """The learner's ``compiler_options`` (:func:`build_learner` sets them; a learner made
+    otherwise has none: XLA's defaults)."""
+    return dict(getattr(learner, "compiler_options", None) or {})
 
 
 def build_mesh(cfg: Config):
@@ -713,7 +719,7 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
         "numerical_faults": faults,
         "device": device_description(),
         # the XLA options the iteration was compiled with (STEP_COMPILER_OPTIONS; none on a CPU)
-        "compiler_options": dict(getattr(learner, "compiler_options", None) or {}),
+        "compiler_options": compiler_options_of(learner),
         **run_peak_memory(pieces + [this_piece()]),
     }
     _write_atomic(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")

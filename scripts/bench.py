@@ -1225,7 +1225,7 @@ def bench_seeds(configs, seeds_list, iterations: int, extra_sets) -> list[dict]:
     """
     import jax
 
-    from kdpp_jax.train import stack_states
+    from kdpp_jax.train import compiler_options_of, stack_states
 
     rows = part_rows()
     for config in configs:
@@ -1250,7 +1250,7 @@ def bench_seeds(configs, seeds_list, iterations: int, extra_sets) -> list[dict]:
                 median_iteration_s=float(np.median(times[1:])) if iterations > 1 else times[0],
                 iteration_s=times, dictionary_size=np.asarray(metrics["dictionary_size"]).tolist(),
                 samples=np.asarray(metrics["samples"]).tolist(),
-                compiler_options=dict(getattr(learner, "compiler_options", None) or {})))
+                compiler_options=compiler_options_of(learner)))
             print(f"  seeds {config} K={k}: median {rows[-1]['median_iteration_s']:.4f} s/it",
                   file=sys.stderr, flush=True)
         base = [r for r in rows if r["config"] == Path(config).stem and r["seeds"] == seeds_list[0]]
