@@ -1,0 +1,99 @@
+"""Profile the hand-size float64 update (gram_inverse, gram_block 512) by kernel and source line,
+and time it (host / queued), in one process.  python prof_update.py [--quick] OUT.json"""
+import functools, json, re, sys, tempfile, time
+from pathlib import Path
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT)); sys.path.insert(0, str(ROOT / "scripts"))
+import profile_iteration as pi
+pi.without_command_buffers()
+import jax, jax.numpy as jnp, numpy as np
+jax.config.update("jax_enable_x64", True)
+import bench
+from kdpp_jax.dictionary import grow_dictionary
+from kdpp_jax.learner import dpp_normal_equations
+from kdpp_jax.regression import solve_dual_weights
+from kdpp_jax.samples import append_samples
+from kdpp_jax.train import device_description
+
+quick = "--quick" in sys.argv
+out_path = Path([a for a in sys.argv[1:] if not a.startswith("--")][0])
+variants = [a.split("=", 1)[1] for a in sys.argv if a.startswith("--variants=")]
+variants = variants[0].split(",") if variants else ["2048:512"]
+rounds = int(([a.split("=", 1)[1] for a in sys.argv if a.startswith("--rounds=")] or ["1"])[0])
+x = bench.build_update_inputs(jnp.float64, quick)
+h = x["state"].hyper
+eqs, _, _ = jax.jit(dpp_normal_equations, static_argnums=7)(
+    x["state"].dictionary, x["state"].alpha, x["state"].samples, x["codes"], x["params"],
+    h.gamma, h.eta, x["chunk"])
+alpha64, _ = solve_dual_weights(x["state"].dictionary.chol, eqs, 0.01)
+result = dict(device=device_description(), sizes=x["sizes"], rows=[])
+def setup(variant):
+    chunk, gblock, *fixed = variant.split(":")
+    chunk, gblock = int(chunk), int(gblock)
+    base = x if chunk == x["chunk"] else bench.with_chunk_size(x, chunk)
+    y = dict(base, **bench.update_learner(base, jnp.float64, "highest", "xla", gblock, True))
+    learner, new = y["learner"], y["new"]
+    if fixed:  # every step gram_block wide (before the last step's widths)
+        learner.gram_widths = (learner.gram_block,)
+    print(variant, "widths", getattr(learner, "gram_widths", None), flush=True)
+    slots = learner.config.dictionary_capacity
+    state = y["state"]._replace(alpha=jnp.pad(alpha64, (0, slots - alpha64.shape[0])))
+    params, codes = x["params"], learner.action_codes
+
+    def growth(d, new, inv):
+        return grow_dictionary(d, new.obs, codes[new.action], jnp.ones(new.action.shape, bool),
+                               params, h.tol, h.jitter, precision=learner.precision,
+                               solve=learner.solve, inv=inv, block_sizes=learner.block_sizes)
+
+    def update(state, new):
+        d, info = growth(state.dictionary, new, state.inv)
+        samples, dropped = append_samples(state.samples, new)
+        out = learner.regression_on_block(state, d, samples, new, dropped == 0)
+        return out[0], out[1], d.count, info.added
+
+    f = jax.jit(update)
+    r = jax.block_until_ready(f(state, new))
+    return f, state, new, r
+
+built = {v: setup(v) for v in variants}
+for rnd in range(rounds):
+    for v in variants:
+        f, state, new, r = built[v]
+        t, _ = bench.timeit(f, state, new, repeats=10, budget_s=20.0)
+        tq = bench.timeit_queued(f, state, new, latency_s=t, budget_s=5.0)
+        a0 = np.asarray(built[variants[0]][3][0])
+        err = float(np.linalg.norm(np.asarray(r[0]) - a0) / np.linalg.norm(a0))
+        result["rows"].append(dict(variant=v, round=rnd, seconds=t, seconds_queued=tq,
+                                   count=int(r[2]), added=int(r[3]), alpha_vs_first=err))
+        print(f"round {rnd} chunk:gram_block {v}: {t*1e3:.2f} ms host, {tq*1e3:.2f} queued, "
+              f"count {int(r[2])}, added {int(r[3])}, alpha vs first {err:.2e}", flush=True)
+if "--profile" in sys.argv:
+    variant = variants[0]
+    f, state, new, r = built[variant]
+    text = f.lower(state, new).compile().as_text()
+    instructions = pi.hlo_instructions(text)
+    module = re.match(r"HloModule ([\w.\-]+)", text)
+    with tempfile.TemporaryDirectory() as dd:
+        t0 = time.perf_counter()
+        with jax.profiler.trace(dd, create_perfetto_trace=True):
+            jax.block_until_ready(f(state, new))
+        host = time.perf_counter() - t0
+        kernels = pi.device_events(pi.trace_events(dd), instructions, module and module.group(1))
+    rows = pi.kernel_table(kernels, instructions, "Learner.regression")
+    p = dict(variant=variant, host_traced=host,
+             busy=sum(q["seconds"] for q in rows), kernel_count=len(kernels),
+             count=int(r[2]), added=int(r[3]), alpha_norm=float(jnp.linalg.norm(r[0])),
+             sources=pi.summed_by(rows, "source"), phases=pi.summed_by(rows, "phase"),
+             kernels=rows[:80])
+    result["profile"] = p
+    print(f"# {variant}: traced {host*1e3:.2f}, busy "
+          f"{p['busy']*1e3:.2f} ms in {len(kernels)} kernels; count {p['count']} added {p['added']}")
+    for q in p["phases"][:25]:
+        print(f"  phase {q['seconds']*1e3:8.3f} ms {q['calls']:5d}  {q['where'] or '(none)'}")
+    for q in p["sources"][:45]:
+        print(f"  src   {q['seconds']*1e3:8.3f} ms {q['calls']:5d}  {q['where'] or '(none)'}")
+    for q in rows[:30]:
+        print(f"  k {q['seconds']*1e3:8.3f} {q['calls']:4d} {q['kernel'][:50]} {q['shape'][:40]} "
+              f"{q['source']}")
+out_path.parent.mkdir(parents=True, exist_ok=True)
+out_path.write_text(json.dumps(result, indent=1) + "\n")
