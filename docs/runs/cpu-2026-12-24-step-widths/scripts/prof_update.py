@@ -1,8 +1,15 @@
-"""Profile the hand-size float64 update (gram_inverse, gram_block 512) by kernel and source line,
-and time it (host / queued), in one process.  python prof_update.py [--quick] OUT.json"""
-import functools, json, re, sys, tempfile, time
+"""Time the hand-size float64 update (gram_inverse) for variants CHUNK:GRAM_BLOCK[:fixed] side by
+side (host / queued, rounds alternated), then with --profile trace the first variant by kernel and
+source line. From the repository root:
+
+    python docs/runs/cpu-2026-12-24-step-widths/scripts/prof_update.py [--quick] \
+        [--variants=2048:512,2560:512] [--rounds=2] [--profile] OUT.json
+
+``:fixed`` set every new-points step gram_block wide under the widths patch beside this file
+(without the patch it changes nothing)."""
+import json, re, sys, tempfile, time
 from pathlib import Path
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path.cwd()  # run from the repository root
 sys.path.insert(0, str(ROOT)); sys.path.insert(0, str(ROOT / "scripts"))
 import profile_iteration as pi
 pi.without_command_buffers()
