@@ -9,6 +9,14 @@ metadata, so a damaged file is detected rather than resumed from.
 Writes go to a temporary file in the same directory, are flushed and fsynced, then renamed onto
 the final name with :func:`os.replace` (atomic on POSIX); the directory is fsynced too. Only the
 newest :data:`KEEP` checkpoints are kept.
+
+A large leaf is stored packed (format 2, :func:`leaf_layout`): only the smallest leading box
+outside which it equals its padding (zeros, or the identity on its last two axes), and of a square
+box that is lower triangular or symmetric only the lower triangle. The learner's arrays are padded
+to static capacities, so this is most of their bytes: the state of ``configs/arm4.toml``'s ten
+seeds after 23 iterations, 696 MB as it is, packs to about 210 MB (README, "Checkpoints").
+Every test is on the bits, so a packed leaf reads back bit for bit (NaN, -0.0 included). The
+packing streams into the file a block of rows at a time, with no packed copy in memory.
 """
 
 from __future__ import annotations
@@ -19,6 +27,7 @@ import os
 import re
 import sys
 import tempfile
+import zipfile
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -26,8 +35,14 @@ import numpy as np
 
 from kdpp_jax.config import ConfigError
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+#: formats this code reads: 1 (every leaf as it is) and 2 (large leaves packed)
+READABLE_FORMATS = (1, 2)
 KEEP = 2
+#: leaves of fewer bytes are stored as they are
+PACK_MIN_BYTES = 1 << 16
+#: rows of a leaf's last two axes scanned, written or read at a time while packing
+PACK_ROWS = 256
 _NAME = re.compile(r"^ckpt-(\d{5,})\.npz$")
 
 
@@ -74,6 +89,160 @@ def _digest(leaves, meta_without_digest: dict) -> str:
         h.update(a.reshape(-1).view(np.uint8))
     h.update(json.dumps(meta_without_digest, sort_keys=True).encode())
     return h.hexdigest()
+
+
+def _bits(a: np.ndarray) -> np.ndarray:
+    """``a``'s bits, as unsigned integers of its item size (C-contiguous, at least 1-D)."""
+    a = np.ascontiguousarray(a)
+    return a.view(np.dtype(f"u{a.dtype.itemsize}"))
+
+
+def _as_matrices(a: np.ndarray) -> np.ndarray:
+    """``a`` as ``(B, R, C)``: its last two axes (a 1-D leaf as one row), the rest flattened."""
+    return a.reshape(1, 1, -1) if a.ndim == 1 else a.reshape(-1, a.shape[-2], a.shape[-1])
+
+
+def _last_true(flags: np.ndarray) -> int:
+    """One past the last True of a 1-D mask (0 if none)."""
+    hits = np.flatnonzero(flags)
+    return int(hits[-1]) + 1 if hits.size else 0
+
+
+def leaf_layout(a: np.ndarray) -> dict | None:
+    """How :func:`save_checkpoint` stores the leaf ``a``: None for as it is (a small or exotic
+    leaf, or one with nothing to trim), else ``{"shape", "pad", "box", "triangle"}``.
+
+    ``pad`` is what ``a`` equals outside its leading box ``a[:box[0], :box[1], ...]``: ``"zeros"``,
+    or ``"eye"`` (the identity on the last two axes, tried for a square leaf whose last element is
+    1: the dictionary's factor is the identity on its padding). ``triangle`` is ``"lower"`` or
+    ``"symmetric"`` where the box is square on the last two axes and every matrix in it is lower
+    triangular (the factor, its inverse) or symmetric (``P P^T``); then only each lower triangle is
+    stored. Every comparison is on the bits, and the leaf is scanned :data:`PACK_ROWS` rows at a
+    time, so no mask of its size is made."""
+    if (a.ndim == 0 or a.nbytes < PACK_MIN_BYTES or a.dtype.kind not in "biuf"
+            or a.dtype.itemsize not in (1, 2, 4, 8)):
+        return None
+    bits = _as_matrices(_bits(a))
+    nb, nr, nc = bits.shape
+    square = a.ndim >= 2 and nr == nc
+    one = _bits(np.ones((), a.dtype))[0]
+    pad = "eye" if square and bits[-1, -1, -1] == one else "zeros"
+    rows_any = np.zeros((nb, nr), bool)
+    cols_any = np.zeros(nc, bool)
+    for b in range(nb):
+        for r0 in range(0, nr, PACK_ROWS):
+            differ = bits[b, r0:r0 + PACK_ROWS] != 0
+            if pad == "eye":
+                r = np.arange(r0, r0 + differ.shape[0])
+                differ[r - r0, r] = bits[b, r, r] != one
+            rows_any[b, r0:r0 + differ.shape[0]] = differ.any(axis=1)
+            cols_any |= differ.any(axis=0)
+    if a.ndim == 1:
+        box = [_last_true(cols_any)]
+    else:
+        lead = rows_any.any(axis=1).reshape(a.shape[:-2])
+        box = [_last_true(lead.any(axis=tuple(j for j in range(lead.ndim) if j != i)))
+               for i in range(lead.ndim)]
+        box += [_last_true(rows_any.any(axis=0)), _last_true(cols_any)]
+    triangle = None
+    if square:
+        k = box[-1] = box[-2] = max(box[-2], box[-1])
+        triangle = "lower" if k > 1 else None
+        for b in range(nb if triangle else 0):  # the padding is both lower and symmetric
+            if any(np.triu(bits[b, r0:r0 + PACK_ROWS, :k], r0 + 1).any()
+                   for r0 in range(0, k, PACK_ROWS)):
+                triangle = "symmetric"
+                break
+        tiles = [(r0, c0) for r0 in range(0, k, PACK_ROWS) for c0 in range(0, r0 + 1, PACK_ROWS)]
+        for b in range(nb if triangle == "symmetric" else 0):
+            m = bits[b]
+            if not all(np.array_equal(m[r0:r0 + PACK_ROWS, c0:c0 + PACK_ROWS],
+                                      m[c0:c0 + PACK_ROWS, r0:r0 + PACK_ROWS].T)
+                       for r0, c0 in tiles):  # each tile of the lower triangle and its mirror
+                triangle = None
+                break
+    if box == list(a.shape) and triangle is None:
+        return None
+    return {"shape": list(a.shape), "pad": pad, "box": box, "triangle": triangle}
+
+
+def _stored_shape(layout: dict) -> tuple:
+    box = layout["box"]
+    if layout["triangle"] is None:
+        return tuple(box)
+    return (*box[:-2], box[-1] * (box[-1] + 1) // 2)
+
+
+def _packed_pieces(a: np.ndarray, layout: dict | None):
+    """The stored array of leaf ``a`` under ``layout``, in C order, as contiguous pieces of at
+    most :data:`PACK_ROWS` rows (an unpacked leaf in slices of its own bytes: no copies)."""
+    if layout is None:
+        flat = np.ascontiguousarray(a).reshape(-1).view(np.uint8)
+        step = 1 << 24
+        for i in range(0, flat.size, step):
+            yield flat[i:i + step]
+        return
+    box = layout["box"]
+    if a.ndim == 1:
+        yield np.ascontiguousarray(a[:box[0]])
+        return
+    nr, nc = box[-2], box[-1]
+    for idx in np.ndindex(*box[:-2]):
+        m = a[idx]
+        for r0 in range(0, nr, PACK_ROWS):
+            r1 = min(r0 + PACK_ROWS, nr)
+            if layout["triangle"] is None:
+                yield np.ascontiguousarray(m[r0:r1, :nc])
+            else:
+                yield np.concatenate([m[i, :i + 1] for i in range(r0, r1)])
+
+
+def _unpack(stored: np.ndarray, layout: dict) -> np.ndarray:
+    """The leaf :func:`_packed_pieces` stored as ``stored`` under ``layout``, bit for bit."""
+    shape = tuple(layout["shape"])
+    out = np.zeros(shape, stored.dtype)
+    if layout["pad"] == "eye":
+        diag = np.arange(shape[-1])
+        out[..., diag, diag] = 1
+    box = layout["box"]
+    if layout["triangle"] is None:
+        out[tuple(slice(0, n) for n in box)] = stored
+        return out
+    k = box[-1]
+    for idx in np.ndindex(*box[:-2]):
+        m, packed, at = out[idx], stored[idx], 0
+        for i in range(k):
+            m[i, :i + 1] = packed[at:at + i + 1]
+            at += i + 1
+        if layout["triangle"] == "symmetric":
+            for r0 in range(0, k, PACK_ROWS):
+                rows = m[r0:r0 + PACK_ROWS, :k]
+                upper = np.triu(np.ones(rows.shape, bool), r0 + 1)
+                rows[upper] = m[:k, r0:r0 + PACK_ROWS].T[upper]
+    return out
+
+
+def _write_npz(f, leaves, layouts, meta: dict) -> None:
+    """Writes the leaves (packed by ``layouts``) and then ``meta``, with its ``sha256`` over the
+    stored arrays as :func:`_digest` computes it, as an uncompressed ``.npz`` (what
+    :func:`numpy.savez` writes, read by :func:`numpy.load`)."""
+    h = hashlib.sha256()
+    with zipfile.ZipFile(f, mode="w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
+        for i, (a, layout) in enumerate(zip(leaves, layouts)):
+            shape = a.shape if layout is None else _stored_shape(layout)
+            with zf.open(f"leaf_{i:04d}.npy", "w", force_zip64=True) as fid:
+                np.lib.format.write_array_header_2_0(fid, {
+                    "descr": np.lib.format.dtype_to_descr(a.dtype), "fortran_order": False,
+                    "shape": tuple(shape)})
+                h.update(f"{a.dtype.str}{tuple(shape)};".encode())
+                for piece in _packed_pieces(a, layout):
+                    piece = piece.reshape(-1).view(np.uint8)
+                    fid.write(piece)
+                    h.update(piece)
+        h.update(json.dumps(meta, sort_keys=True).encode())
+        meta["sha256"] = h.hexdigest()
+        with zf.open("meta.npy", "w", force_zip64=True) as fid:
+            np.lib.format.write_array(fid, np.frombuffer(json.dumps(meta).encode(), np.uint8))
 
 
 def checkpoint_path(directory, iteration: int) -> Path:
@@ -127,27 +296,35 @@ def write_atomic(path, write) -> None:
     _fsync_dir(path.parent)
 
 
-def save_checkpoint(directory, state, iteration: int, success_at, extra: dict, config_dict) -> Path:
-    """Writes ``state`` after ``iteration`` completed iterations; returns the checkpoint's path."""
+def _host_leaves(state) -> list:
+    """The state's leaves on the host, in ``jax.tree_util.tree_flatten`` order."""
     import jax
 
-    directory = Path(directory)
-    directory.mkdir(parents=True, exist_ok=True)
-    leaves = [np.asarray(x) for x in jax.tree_util.tree_flatten(jax.device_get(state))[0]]
-    meta = {
+    return [np.asarray(x) for x in jax.tree_util.tree_flatten(jax.device_get(state))[0]]
+
+
+def _metadata(iteration: int, success_at, extra: dict, config_dict, num_leaves: int) -> dict:
+    """The checkpoint's metadata, as JSON values (so later changes to the caller's lists are not
+    in it)."""
+    return {
         "format_version": FORMAT_VERSION,
         "iteration": int(iteration),
         "success_at": [None if s is None else int(s) for s in success_at],
         "extra": _normalize(extra),
         "config": _normalize(config_dict),
-        "num_leaves": len(leaves),
+        "num_leaves": num_leaves,
     }
-    meta["sha256"] = _digest(leaves, meta)
-    arrays = {f"leaf_{i:04d}": a for i, a in enumerate(leaves)}
-    arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
 
-    final = checkpoint_path(directory, iteration)
-    write_atomic(final, lambda f: np.savez(f, **arrays))
+
+def _write_checkpoint(directory, leaves: list, meta: dict) -> Path:
+    """Packs and writes host ``leaves`` with ``meta`` atomically, then keeps the newest
+    :data:`KEEP` checkpoints and removes temporaries of killed writes."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    layouts = [leaf_layout(a) for a in leaves]
+    meta = dict(meta, layout=layouts)
+    final = checkpoint_path(directory, meta["iteration"])
+    write_atomic(final, lambda f: _write_npz(f, leaves, layouts, meta))
     for _, old in list_checkpoints(directory)[:-KEEP]:
         try:
             old.unlink()
@@ -161,6 +338,69 @@ def save_checkpoint(directory, state, iteration: int, success_at, extra: dict, c
     return final
 
 
+def save_checkpoint(directory, state, iteration: int, success_at, extra: dict, config_dict) -> Path:
+    """Writes ``state`` after ``iteration`` completed iterations; returns the checkpoint's path."""
+    leaves = _host_leaves(state)
+    return _write_checkpoint(directory, leaves,
+                             _metadata(iteration, success_at, extra, config_dict, len(leaves)))
+
+
+class CheckpointWriter:
+    """:func:`save_checkpoint` that can write in the background.
+
+    With ``background``, :meth:`save` takes the state's host copy and its metadata at once and
+    packs, hashes and writes them on a thread while the caller goes on (the next iteration). Meant
+    for a state that ``jax.device_get`` copies off a GPU: on the CPU the host leaves are the
+    device buffers themselves, which would then stay referenced through the next iteration and
+    cost it its donation (a second state in memory), so there it writes in the foreground
+    (:data:`BACKGROUND`). One write at a time, in order: :meth:`save` first waits for the one
+    before, so at most one host copy is held. :meth:`wait` returns once the last write is on disk
+    and raises its error if it failed; ``on_saved(iteration)`` is called after each write."""
+
+    def __init__(self, background: bool = False, on_saved=None):
+        self.background = background
+        self.on_saved = on_saved
+        self._thread = None
+        self._error = None
+
+    def save(self, directory, state, iteration: int, success_at, extra: dict, config_dict):
+        import threading
+
+        self.wait()
+        leaves = _host_leaves(state)
+        job = (directory, leaves, _metadata(iteration, success_at, extra, config_dict,
+                                            len(leaves)))
+        if not self.background:
+            self._write(*job)
+            return
+        self._thread = threading.Thread(target=self._write_noting_error, args=job,
+                                        name="kdpp-checkpoint", daemon=True)
+        self._thread.start()
+
+    def _write(self, directory, leaves, meta):
+        _write_checkpoint(directory, leaves, meta)
+        if self.on_saved is not None:
+            self.on_saved(meta["iteration"])
+
+    def _write_noting_error(self, *job):
+        try:
+            self._write(*job)
+        except BaseException as e:  # raised again by wait(), in the caller's thread
+            self._error = e
+
+    def wait(self) -> None:
+        if self._thread is not None:
+            self._thread.join()
+            self._thread = None
+        if self._error is not None:
+            error, self._error = self._error, None
+            raise error
+
+
+#: whether :class:`CheckpointWriter` writes in the background, by JAX backend (others: True)
+BACKGROUND = {"cpu": False}
+
+
 def _read(path: Path):
     """``(meta, leaves)`` of a checkpoint; raises ``ValueError`` when it is damaged."""
     try:
@@ -170,11 +410,19 @@ def _read(path: Path):
             leaves = [z[f"leaf_{i:04d}"] for i in range(n)]
     except Exception as e:  # truncated zip, bad CRC, missing entry, bad JSON, ...
         raise ValueError(f"{type(e).__name__}: {e}".splitlines()[0] if str(e) else type(e).__name__)
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise ValueError(f"format version {meta.get('format_version')!r}, expected {FORMAT_VERSION}")
+    if meta.get("format_version") not in READABLE_FORMATS:
+        raise ValueError(f"format version {meta.get('format_version')!r}, expected one of "
+                         f"{READABLE_FORMATS}")
     stored = meta.pop("sha256", None)
     if stored != _digest(leaves, meta):
         raise ValueError("checksum mismatch")
+    layouts = meta.get("layout") or [None] * n
+    try:
+        for i, layout in enumerate(layouts):  # one at a time: each packed array freed in turn
+            if layout is not None:
+                leaves[i] = _unpack(leaves[i], layout)
+    except Exception as e:  # a layout that does not fit its array
+        raise ValueError(f"unreadable packed leaf ({type(e).__name__}: {e})".splitlines()[0])
     return meta, leaves
 
 

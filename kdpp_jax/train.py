@@ -510,7 +510,8 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
     import jax
 
     from kdpp_jax.baselines import Intractable
-    from kdpp_jax.checkpoint import list_checkpoints, load_latest_checkpoint, save_checkpoint
+    from kdpp_jax.checkpoint import (BACKGROUND, CheckpointWriter, list_checkpoints,
+                                     load_latest_checkpoint)
 
     if learner is None:
         try:
@@ -654,10 +655,16 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
             # the sample store's block layout depends on the device count (see Learner)
             "devices": int(getattr(learner, "devices", 1)),
         }
-        save_checkpoint(out_dir, state, t + 1, success_at, extra, config_dict)
-        last_saved[0] = t + 1
+        writer.save(out_dir, state, t + 1, success_at, extra, config_dict)
+        if done or stop:  # on disk before the run reports it or stops
+            writer.wait()
         if stop:
             raise Interrupted(t + 1, stop[0])
+
+    # off a CPU the packing and writing of a checkpoint overlap the next iteration (README,
+    # "Checkpoints"); a sequential learner's N x N state is written where it is, with no copy
+    writer = CheckpointWriter(BACKGROUND.get(jax.default_backend(), True) and not sequential,
+                              on_saved=lambda t: last_saved.__setitem__(0, t))
 
     # the DPP/LSPI duals are N x N per seed: check the compiled program fits before running it
     memory_limit = device_memory_bytes() if cfg.algo.name in ("dpp", "lspi") else None
@@ -686,8 +693,11 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
             f"{cfg.algo.max_dual_gb:g} GB by its estimate, but {e}", f,
             f * f * learner.dtype.itemsize, n, e.need), resume)
     finally:
-        log.close()
-        progress.close()
+        try:
+            writer.wait()
+        finally:
+            log.close()
+            progress.close()
     wall_s = prior_wall + time.perf_counter() - t_start
     # the counters only: a DPP state with a kept factor holds N x N per seed
     final = jax.device_get(state._replace(**{f: None for f in state._fields if f not in (

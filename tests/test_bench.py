@@ -455,6 +455,31 @@ def test_cholesky_bench_forms_agree_with_numpy(tmp_path):
         bc.main(["--quick", "--sizes", "huge"])
 
 
+def test_checkpoint_bench_writes_both_formats_and_checks_them(tmp_path, capsys):
+    """bench_checkpoint on a small synthetic state: both formats read back bit for bit, format 2
+    is the smaller, from a checkpoint file too; bad input is refused."""
+    import json
+
+    import bench_checkpoint as bck
+
+    from kdpp_jax.checkpoint import save_checkpoint
+
+    out = tmp_path / "ck.json"
+    bck.main(["--synthetic", "--seeds", "2", "--capacity", "128", "--points", "70", "--samples",
+              "300", "--store", "1000", "--inverse", "--rounds", "1", "--json", str(out)])
+    saved = json.loads(out.read_text())
+    assert saved["sizes"]["format 2"] < 0.5 * saved["sizes"]["format 1"]
+    assert "both read back bit for bit" in capsys.readouterr().out
+    leaves = bck.synthetic_leaves(1, 128, 100, 10, 64, False)
+    path = save_checkpoint(tmp_path / "run", leaves, 1, [None], {}, {})
+    bck.main([str(path), "--rounds", "1", "--json", str(out)])
+    assert json.loads(out.read_text())["source"] == str(path)
+    with pytest.raises(SystemExit):
+        bck.main(["--synthetic", "--points", "5000"])
+    with pytest.raises(SystemExit):
+        bck.main([])
+
+
 def test_profile_reads_instructions_and_stacks_from_hlo_text():
     """profile_iteration's HLO parsing: tuple shapes and opcodes, the stack-frame tables as
     jaxlib writes them (each parent named one past its id, a root's as 1) and in the other

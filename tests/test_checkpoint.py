@@ -93,6 +93,104 @@ def test_round_trip_is_exact_and_keeps_two(tmp_path, learner_state):
     assert load_latest_checkpoint(tmp_path / "empty", template, cfg.to_dict()) is None
 
 
+def _padded_leaves():
+    """Leaves shaped like a learner state's, each padded past a leading box, with the values a
+    bit-level packing must keep: NaN with a payload, -0.0, infinities, and near misses."""
+    rng = np.random.default_rng(3)
+    c = 96
+    factor = np.broadcast_to(np.eye(c), (2, c, c)).copy()  # a factor: identity on the padding
+    low = np.tril(rng.standard_normal((2, 40, 40)))
+    low[0, 3, 1] = np.frombuffer(np.uint64(0x7FF8000000000ABC).tobytes(), np.float64)[0]
+    low[1, 5, 2], low[1, 6, 0] = -0.0, -np.inf
+    factor[:, :40, :40] = low
+    g = np.zeros((2, c, c))  # P P^T: symmetric, zero on the padding
+    x = rng.standard_normal((2, 50, 50))
+    g[:, :50, :50] = x + np.swapaxes(x, 1, 2)
+    near = g.copy()  # one bit short of symmetric: stored as a box
+    near[1, 10, 3] = np.nextafter(near[1, 10, 3], np.inf)
+    minus_zero = np.zeros((2, c, c))  # -0.0 on the padding is not padding
+    minus_zero[1, 90, 91] = -0.0
+    store = np.zeros((2, 4000, 3), np.float32)
+    store[:, :1234] = rng.standard_normal((2, 1234, 3))
+    valid = np.zeros((2, 40000), bool)
+    valid[0, :777] = True
+    counts = np.zeros(30000, np.int32)
+    counts[:10] = 7
+    return {"factor": factor, "gram": g, "near": near, "minus_zero": minus_zero,
+            "all_padding": np.zeros((2, c, c)), "store": store, "valid": valid, "counts": counts,
+            "small": rng.standard_normal((2, 8, 8)), "full": rng.standard_normal((2, c, c))}
+
+
+def test_packed_leaves_read_back_bit_for_bit_and_smaller(tmp_path):
+    """Format 2 stores a large leaf's leading box (and of a triangular or symmetric square box
+    its lower triangle): each leaf reads back with the same bits, and the layouts are the ones
+    the comparisons on the bits give."""
+    import io
+
+    from kdpp_jax.checkpoint import _read, _write_npz, leaf_layout
+
+    leaves = _padded_leaves()
+    want = {"factor": ("eye", [2, 40, 40], "lower"), "gram": ("zeros", [2, 50, 50], "symmetric"),
+            "near": ("zeros", [2, 50, 50], None), "minus_zero": ("zeros", [2, 92, 92], None),
+            "all_padding": ("zeros", [0, 0, 0], None), "store": ("zeros", [2, 1234, 3], None),
+            "valid": ("zeros", [1, 777], None), "counts": ("zeros", [10], None),
+            "small": None, "full": None}
+    layouts = []
+    for name, a in leaves.items():
+        layout = leaf_layout(a)
+        layouts.append(layout)
+        got = None if layout is None else (layout["pad"], layout["box"], layout["triangle"])
+        assert got == want[name], name
+    buf = io.BytesIO()
+    _write_npz(buf, list(leaves.values()), layouts, {"format_version": 2, "num_leaves": len(leaves),
+                                                     "layout": layouts})
+    raw = sum(a.nbytes for a in leaves.values())
+    assert buf.tell() < 0.5 * raw
+    f = tmp_path / "ckpt-00001.npz"
+    f.write_bytes(buf.getvalue())
+    _, back = _read(f)
+    for (name, a), b in zip(leaves.items(), back):
+        assert b.dtype == a.dtype and b.shape == a.shape, name
+        assert np.ascontiguousarray(b).tobytes() == np.ascontiguousarray(a).tobytes(), name
+
+
+def test_a_format_1_checkpoint_still_resumes(tmp_path, learner_state):
+    """Checkpoints written before packing (format 1: every leaf as it is, ``numpy.savez``) read
+    back as they were written."""
+    import json
+
+    from kdpp_jax.checkpoint import _digest
+
+    cfg, state, template = learner_state
+    leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(state)]
+    meta = {"format_version": 1, "iteration": 4, "success_at": [None, 2], "extra": EXTRA,
+            "config": json.loads(json.dumps(cfg.to_dict())), "num_leaves": len(leaves)}
+    meta["sha256"] = _digest(leaves, meta)
+    arrays = {f"leaf_{i:04d}": a for i, a in enumerate(leaves)}
+    arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+    (tmp_path / "ck").mkdir()
+    np.savez(tmp_path / "ck" / "ckpt-00004.npz", **arrays)
+    ck = load_latest_checkpoint(tmp_path / "ck", template, cfg.to_dict())
+    assert ck.iteration == 4 and ck.success_at == [None, 2]
+    assert_same_tree(ck.state, state)
+
+
+def test_an_initial_state_checkpoint_is_small(tmp_path, x64):
+    """A fresh float64 state (an empty dictionary: the factor the identity, ``P P^T`` zero, no
+    samples) packs to a small fraction of its arrays' bytes (its leaves under
+    ``PACK_MIN_BYTES`` are stored as they are) and restores exactly."""
+    from kdpp_jax.learner import make_learner
+    from kdpp_jax.train import build_env, stack_states
+
+    cfg = load_config(write(tmp_path, TINY6))
+    state = stack_states([make_learner(build_env(cfg), cfg.kdpp, dtype=np.float64).init()] * 2)
+    path = save_checkpoint(tmp_path / "ck", state, 1, [None, None], EXTRA, cfg.to_dict())
+    raw = sum(np.asarray(x).nbytes for x in jax.tree_util.tree_leaves(state))
+    assert raw > 200_000 and path.stat().st_size < 0.2 * raw
+    ck = load_latest_checkpoint(tmp_path / "ck", state, cfg.to_dict())
+    assert_same_tree(ck.state, state)
+
+
 def test_kept_inverse_round_trips_and_old_states_are_refused(tmp_path, x64):
     """With ``run.gram_inverse`` the state keeps the factor's inverse as one more leaf (None, no
     leaf, without it): it round-trips exactly, and a checkpoint of the other kind is refused with
@@ -197,16 +295,22 @@ def test_grid_baseline_keys_do_not_stop_a_kdpp_resume(tmp_path, learner_state):
 # --- the command line ---------------------------------------------------------------------------
 
 
-def start(args, out_dir, log_name):
+# kdpp-train with its checkpoints written in the background on the CPU too, as on a GPU
+BACKGROUND_MAIN = ("import sys; from kdpp_jax import checkpoint; checkpoint.BACKGROUND['cpu'] = "
+                   "True; from kdpp_jax.train import main; sys.exit(main(sys.argv[1:]))")
+
+
+def start(args, out_dir, log_name, background=False):
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     log = open(out_dir.parent / log_name, "w+")
-    proc = subprocess.Popen([sys.executable, "-m", "kdpp_jax.train", *map(str, args)],
+    how = ["-c", BACKGROUND_MAIN] if background else ["-m", "kdpp_jax.train"]
+    proc = subprocess.Popen([sys.executable, *how, *map(str, args)],
                             stdout=log, stderr=subprocess.STDOUT, text=True, env=ENV)
     return proc, log
 
 
-def run(args, out_dir, log_name, timeout=240):
-    proc, log = start(args, out_dir, log_name)
+def run(args, out_dir, log_name, timeout=240, background=False):
+    proc, log = start(args, out_dir, log_name, background)
     proc.wait(timeout=timeout)
     log.seek(0)
     return proc.returncode, log.read()
@@ -220,12 +324,12 @@ def wait_for(path: Path, proc, timeout=240):
         time.sleep(0.002)
 
 
-def signal_after_first_checkpoint(tmp_path, sig, log_name):
+def signal_after_first_checkpoint(tmp_path, sig, log_name, background=False):
     """A run of TINY6 sent ``sig`` once its first checkpoint exists; returns its config, output
     directory, exit code and log (which must hold no traceback)."""
     cfg = write(tmp_path, TINY6)
     out = tmp_path / "run"
-    proc, log = start([cfg, "--seeds", 2, "--out", out], out, log_name)
+    proc, log = start([cfg, "--seeds", 2, "--out", out], out, log_name, background)
     try:
         wait_for(out / "ckpt-00001.npz", proc)
         proc.send_signal(sig)
@@ -283,10 +387,11 @@ def reference(tmp_path_factory):
         proc.kill()
 
 
-def test_killed_run_resumes_identically(tmp_path, reference):
+@pytest.mark.parametrize("background", [False, True], ids=["foreground", "background"])
+def test_killed_run_resumes_identically(tmp_path, reference, background):
     cfg = write(tmp_path, TINY6)
     out = tmp_path / "run"
-    proc, _ = start([cfg, "--seeds", 2, "--out", out], out, "killed.log")
+    proc, _ = start([cfg, "--seeds", 2, "--out", out], out, "killed.log", background)
     try:
         wait_for(out / "ckpt-00002.npz", proc)
         proc.send_signal(signal.SIGKILL)
@@ -310,8 +415,10 @@ def test_killed_run_resumes_identically(tmp_path, reference):
     assert s["peak_memory_bytes"] == max(first["peak_bytes"], second["peak_bytes"])
 
 
-def test_sigint_saves_and_resumes(tmp_path, reference):
-    cfg, out, rc, text = signal_after_first_checkpoint(tmp_path, signal.SIGINT, "sigint.log")
+@pytest.mark.parametrize("background", [False, True], ids=["foreground", "background"])
+def test_sigint_saves_and_resumes(tmp_path, reference, background):
+    cfg, out, rc, text = signal_after_first_checkpoint(tmp_path, signal.SIGINT, "sigint.log",
+                                                       background)
     assert rc == 130
     m = re.search(r"^kdpp-train: interrupted at iteration (\d+); resume with: "
                   r"kdpp-train --resume (.+)$", text, re.M)
@@ -329,6 +436,48 @@ def test_sigint_saves_and_resumes(tmp_path, reference):
     ref = reference()
     assert rows(out) == ref["rows"]
     assert summary(out) == ref["summary"]
+
+
+def test_a_background_run_writes_what_a_foreground_one_does(tmp_path, reference):
+    """Checkpoints written in the background (a GPU's way) give the run's metrics and summary,
+    and its last checkpoint is on disk, whole, when the run returns."""
+    cfg = write(tmp_path, TINY6)
+    out = tmp_path / "run"
+    rc, log = run([cfg, "--seeds", 2, "--out", out, "--quiet"], out, "bg.log", background=True)
+    assert rc == 0, log
+    ref = reference()
+    assert rows(out) == ref["rows"] and summary(out) == ref["summary"]
+    done = ref["summary"]["iterations_run"]
+    assert [t for t, _ in list_checkpoints(out)] == [done - 1, done]
+    assert not list(out.glob(".ckpt-*"))
+
+
+def test_the_background_writer_keeps_order_snapshots_and_errors(tmp_path, learner_state):
+    """``CheckpointWriter(background=True)``: each save holds the state and metadata as they were
+    when it was called, writes keep their order, and a failed write raises from ``wait``."""
+    from kdpp_jax.checkpoint import CheckpointWriter
+
+    cfg, state, template = learner_state
+    saved = []
+    writer = CheckpointWriter(background=True, on_saved=saved.append)
+    d = tmp_path / "ck"
+    extra = {"final_reward": [-1.0, None]}
+    for t in (1, 2, 3):
+        writer.save(d, jax.tree_util.tree_map(lambda x: x + t, state), t, [None, None], extra,
+                    cfg.to_dict())
+        extra["final_reward"][0] = -1.0 - t  # after the call: not in checkpoint t
+    writer.wait()
+    assert saved == [1, 2, 3] and [t for t, _ in list_checkpoints(d)] == [2, 3]
+    ck = load_latest_checkpoint(d, template, cfg.to_dict())
+    assert ck.iteration == 3 and ck.extra["final_reward"] == [-3.0, None]
+    assert_same_tree(ck.state, jax.tree_util.tree_map(lambda x: x + 3, state))
+    blocked = tmp_path / "a-file"
+    blocked.write_text("")
+    writer.save(blocked, state, 4, [None, None], {}, cfg.to_dict())  # returns before the write
+    with pytest.raises(OSError):
+        writer.wait()
+    writer.wait()  # the error is raised once
+    assert saved == [1, 2, 3]
 
 
 def test_sigterm_saves_like_sigint(tmp_path):
