@@ -16,7 +16,8 @@ box that is lower triangular or symmetric only the lower triangle. The learner's
 to static capacities, so this is most of their bytes: the state of ``configs/arm4.toml``'s ten
 seeds after 23 iterations, 696 MB as it is, packs to about 210 MB (README, "Checkpoints").
 Every test is on the bits, so a packed leaf reads back bit for bit (NaN, -0.0 included). The
-packing streams into the file a block of rows at a time, with no packed copy in memory.
+packing streams into the file: a stored array of at most :data:`PACK_PIECE_BYTES` is copied out
+whole, a larger one in tiles and rows, so no packed copy of a large leaf is made.
 """
 
 from __future__ import annotations
@@ -41,8 +42,15 @@ READABLE_FORMATS = (1, 2)
 KEEP = 2
 #: leaves of fewer bytes are stored as they are
 PACK_MIN_BYTES = 1 << 16
-#: rows of a leaf's last two axes scanned, written or read at a time while packing
+#: elements of a leaf compared at a time while packing
+PACK_TILE = 1 << 20
+#: rows of a triangle written or read at a time, and the side of the tiles compared with their
+#: mirrors, for a triangle larger than SMALL_TRIANGLE
 PACK_ROWS = 256
+#: a triangle of at most this side is gathered in one step (its indices are 16 k^2 / 2 bytes)
+SMALL_TRIANGLE = 1024
+#: a stored array of at most this many bytes is written as one copy; larger ones in pieces
+PACK_PIECE_BYTES = 1 << 26
 _NAME = re.compile(r"^ckpt-(\d{5,})\.npz$")
 
 
@@ -103,9 +111,46 @@ def _as_matrices(a: np.ndarray) -> np.ndarray:
 
 
 def _last_true(flags: np.ndarray) -> int:
-    """One past the last True of a 1-D mask (0 if none)."""
-    hits = np.flatnonzero(flags)
-    return int(hits[-1]) + 1 if hits.size else 0
+    """One past the last True of a mask, read flat (0 if none)."""
+    flags = np.asarray(flags).reshape(-1)
+    return flags.size - int(np.argmax(flags[::-1])) if flags.any() else 0
+
+
+def _tiles(nb: int, nr: int, nc: int):
+    """``(b0, b1, r0, r1, c0, c1)``: blocks of a ``(B, R, C)`` array in C order, each of at most
+    :data:`PACK_TILE` elements (whole matrices, else whole rows, else pieces of a row)."""
+    per = max(nr * nc, 1)
+    if per <= PACK_TILE:
+        bs, rs, cs = PACK_TILE // per, max(nr, 1), max(nc, 1)
+    elif nc <= PACK_TILE:
+        bs, rs, cs = 1, PACK_TILE // nc, nc
+    else:
+        bs, rs, cs = 1, 1, PACK_TILE
+    for b0 in range(0, nb, bs):
+        for r0 in range(0, nr, rs):
+            for c0 in range(0, nc, cs):
+                yield b0, min(b0 + bs, nb), r0, min(r0 + rs, nr), c0, min(c0 + cs, nc)
+
+
+def _is_lower(bits: np.ndarray, k: int) -> bool:
+    """Every matrix of ``bits`` (B, C, C) zero above the diagonal in its leading k x k block."""
+    for b0, b1, r0, r1, _, _ in _tiles(bits.shape[0], k, k):
+        if np.triu(bits[b0:b1, r0:r1, :k], r0 + 1).any():
+            return False
+    return True
+
+
+def _is_symmetric(bits: np.ndarray, k: int) -> bool:
+    """Every matrix of ``bits`` (B, C, C) symmetric in its leading k x k block, bit for bit."""
+    nb = bits.shape[0]
+    if k * k <= PACK_TILE:
+        step = PACK_TILE // (k * k)
+        return all(np.array_equal(t, np.swapaxes(t, 1, 2))
+                   for t in (bits[b0:b0 + step, :k, :k] for b0 in range(0, nb, step)))
+    n = PACK_ROWS
+    return all(np.array_equal(bits[b, r0:min(r0 + n, k), c0:min(c0 + n, k)],
+                              bits[b, c0:min(c0 + n, k), r0:min(r0 + n, k)].T)
+               for b in range(nb) for r0 in range(0, k, n) for c0 in range(0, r0 + 1, n))
 
 
 def leaf_layout(a: np.ndarray) -> dict | None:
@@ -117,26 +162,26 @@ def leaf_layout(a: np.ndarray) -> dict | None:
     1: the dictionary's factor is the identity on its padding). ``triangle`` is ``"lower"`` or
     ``"symmetric"`` where the box is square on the last two axes and every matrix in it is lower
     triangular (the factor, its inverse) or symmetric (``P P^T``); then only each lower triangle is
-    stored. Every comparison is on the bits, and the leaf is scanned :data:`PACK_ROWS` rows at a
-    time, so no mask of its size is made."""
+    stored. Every comparison is on the bits, a tile of at most :data:`PACK_TILE` elements at a
+    time, so no mask of the leaf's size is made."""
     if (a.ndim == 0 or a.nbytes < PACK_MIN_BYTES or a.dtype.kind not in "biuf"
             or a.dtype.itemsize not in (1, 2, 4, 8)):
         return None
     bits = _as_matrices(_bits(a))
     nb, nr, nc = bits.shape
     square = a.ndim >= 2 and nr == nc
-    one = _bits(np.ones((), a.dtype))[0]
+    one = _bits(np.ones(1, a.dtype))[0]
     pad = "eye" if square and bits[-1, -1, -1] == one else "zeros"
     rows_any = np.zeros((nb, nr), bool)
     cols_any = np.zeros(nc, bool)
-    for b in range(nb):
-        for r0 in range(0, nr, PACK_ROWS):
-            differ = bits[b, r0:r0 + PACK_ROWS] != 0
-            if pad == "eye":
-                r = np.arange(r0, r0 + differ.shape[0])
-                differ[r - r0, r] = bits[b, r, r] != one
-            rows_any[b, r0:r0 + differ.shape[0]] = differ.any(axis=1)
-            cols_any |= differ.any(axis=0)
+    for b0, b1, r0, r1, c0, c1 in _tiles(nb, nr, nc):
+        tile = bits[b0:b1, r0:r1, c0:c1]
+        differ = tile != 0
+        if pad == "eye":  # the tile's stretch of the diagonal
+            d = np.arange(max(r0, c0), min(r1, c1))
+            differ[:, d - r0, d - c0] = tile[:, d - r0, d - c0] != one
+        rows_any[b0:b1, r0:r1] |= differ.any(axis=2)
+        cols_any[c0:c1] |= differ.any(axis=(0, 1))
     if a.ndim == 1:
         box = [_last_true(cols_any)]
     else:
@@ -145,22 +190,11 @@ def leaf_layout(a: np.ndarray) -> dict | None:
                for i in range(lead.ndim)]
         box += [_last_true(rows_any.any(axis=0)), _last_true(cols_any)]
     triangle = None
-    if square:
+    if square:  # (the padding is both lower triangular and symmetric)
         k = box[-1] = box[-2] = max(box[-2], box[-1])
-        triangle = "lower" if k > 1 else None
-        for b in range(nb if triangle else 0):  # the padding is both lower and symmetric
-            if any(np.triu(bits[b, r0:r0 + PACK_ROWS, :k], r0 + 1).any()
-                   for r0 in range(0, k, PACK_ROWS)):
-                triangle = "symmetric"
-                break
-        tiles = [(r0, c0) for r0 in range(0, k, PACK_ROWS) for c0 in range(0, r0 + 1, PACK_ROWS)]
-        for b in range(nb if triangle == "symmetric" else 0):
-            m = bits[b]
-            if not all(np.array_equal(m[r0:r0 + PACK_ROWS, c0:c0 + PACK_ROWS],
-                                      m[c0:c0 + PACK_ROWS, r0:r0 + PACK_ROWS].T)
-                       for r0, c0 in tiles):  # each tile of the lower triangle and its mirror
-                triangle = None
-                break
+        if k > 1:
+            triangle = ("lower" if _is_lower(bits, k)
+                        else "symmetric" if _is_symmetric(bits, k) else None)
     if box == list(a.shape) and triangle is None:
         return None
     return {"shape": list(a.shape), "pad": pad, "box": box, "triangle": triangle}
@@ -174,27 +208,39 @@ def _stored_shape(layout: dict) -> tuple:
 
 
 def _packed_pieces(a: np.ndarray, layout: dict | None):
-    """The stored array of leaf ``a`` under ``layout``, in C order, as contiguous pieces of at
-    most :data:`PACK_ROWS` rows (an unpacked leaf in slices of its own bytes: no copies)."""
+    """The stored array of leaf ``a`` under ``layout``, in C order, as contiguous pieces: the
+    whole of it where it is at most :data:`PACK_PIECE_BYTES` (and a triangle's side at most
+    :data:`SMALL_TRIANGLE`), else a tile, a row or a block of :data:`PACK_ROWS` triangle rows at
+    a time; an unpacked leaf, and whole rows of a box, as slices of the leaf's own memory."""
+    a = np.ascontiguousarray(a)  # (the host leaves are; a copy only for another order)
     if layout is None:
-        flat = np.ascontiguousarray(a).reshape(-1).view(np.uint8)
-        step = 1 << 24
-        for i in range(0, flat.size, step):
-            yield flat[i:i + step]
+        flat = a.reshape(-1).view(np.uint8)
+        for i in range(0, flat.size, PACK_PIECE_BYTES):
+            yield flat[i:i + PACK_PIECE_BYTES]
         return
     box = layout["box"]
-    if a.ndim == 1:
-        yield np.ascontiguousarray(a[:box[0]])
-        return
-    nr, nc = box[-2], box[-1]
-    for idx in np.ndindex(*box[:-2]):
-        m = a[idx]
-        for r0 in range(0, nr, PACK_ROWS):
-            r1 = min(r0 + PACK_ROWS, nr)
-            if layout["triangle"] is None:
-                yield np.ascontiguousarray(m[r0:r1, :nc])
-            else:
-                yield np.concatenate([m[i, :i + 1] for i in range(r0, r1)])
+    sub = a[tuple(slice(0, n) for n in box)]
+    k = box[-1]
+    if layout["triangle"] is None and sub.nbytes <= PACK_PIECE_BYTES:
+        yield np.ascontiguousarray(sub)
+    elif layout["triangle"] is not None and sub.nbytes <= PACK_PIECE_BYTES and k <= SMALL_TRIANGLE:
+        rows, cols = np.tril_indices(k)
+        yield sub[..., rows, cols]
+    elif a.ndim == 1:
+        flat = sub.view(np.uint8)
+        for i in range(0, flat.size, PACK_PIECE_BYTES):
+            yield flat[i:i + PACK_PIECE_BYTES]
+    else:
+        nr, nc = box[-2], box[-1]
+        for idx in np.ndindex(*box[:-2]):
+            m = a[idx]
+            if layout["triangle"] is not None:
+                for r0 in range(0, nr, PACK_ROWS):
+                    yield np.concatenate([m[i, :i + 1] for i in range(r0, min(r0 + PACK_ROWS, nr))])
+                continue
+            for _, _, r0, r1, c0, c1 in _tiles(1, nr, nc):
+                # a slice of the leaf's memory where the tile's rows are whole or one, else a copy
+                yield np.ascontiguousarray(m[r0:r1, c0:c1])
 
 
 def _unpack(stored: np.ndarray, layout: dict) -> np.ndarray:
@@ -205,10 +251,17 @@ def _unpack(stored: np.ndarray, layout: dict) -> np.ndarray:
         diag = np.arange(shape[-1])
         out[..., diag, diag] = 1
     box = layout["box"]
+    sub = out[tuple(slice(0, n) for n in box)]
     if layout["triangle"] is None:
-        out[tuple(slice(0, n) for n in box)] = stored
+        sub[...] = stored
         return out
     k = box[-1]
+    if k <= SMALL_TRIANGLE:
+        rows, cols = np.tril_indices(k)
+        sub[..., rows, cols] = stored
+        if layout["triangle"] == "symmetric":
+            sub[..., cols, rows] = stored
+        return out
     for idx in np.ndindex(*box[:-2]):
         m, packed, at = out[idx], stored[idx], 0
         for i in range(k):
@@ -234,7 +287,9 @@ def _write_npz(f, leaves, layouts, meta: dict) -> None:
                 np.lib.format.write_array_header_2_0(fid, {
                     "descr": np.lib.format.dtype_to_descr(a.dtype), "fortran_order": False,
                     "shape": tuple(shape)})
-                h.update(f"{a.dtype.str}{tuple(shape)};".encode())
+                # the shape _digest reads back (a 0-d leaf as one element, as it hashes it)
+                hashed = np.ascontiguousarray(a).shape if layout is None else tuple(shape)
+                h.update(f"{a.dtype.str}{hashed};".encode())
                 for piece in _packed_pieces(a, layout):
                     piece = piece.reshape(-1).view(np.uint8)
                     fid.write(piece)
@@ -353,9 +408,13 @@ class CheckpointWriter:
     for a state that ``jax.device_get`` copies off a GPU: on the CPU the host leaves are the
     device buffers themselves, which would then stay referenced through the next iteration and
     cost it its donation (a second state in memory), so there it writes in the foreground
-    (:data:`BACKGROUND`). One write at a time, in order: :meth:`save` first waits for the one
-    before, so at most one host copy is held. :meth:`wait` returns once the last write is on disk
-    and raises its error if it failed; ``on_saved(iteration)`` is called after each write."""
+    (:data:`BACKGROUND`). One write at a time, in order, so at most one host copy is held: a
+    :meth:`save` first waits for the one before, or with ``skip_if_busy`` returns False without
+    taking a copy while it is still being written (the training loop's checkpoints due mid-run,
+    so that iterations faster than a write, such as ten arm seeds' on a GPU, never wait for one;
+    the last iteration's and a signal's are always written). :meth:`wait` returns once the last
+    write is on disk and raises its error if it failed; ``on_saved(iteration)`` is called after
+    each write."""
 
     def __init__(self, background: bool = False, on_saved=None):
         self.background = background
@@ -363,19 +422,30 @@ class CheckpointWriter:
         self._thread = None
         self._error = None
 
-    def save(self, directory, state, iteration: int, success_at, extra: dict, config_dict):
+    @property
+    def busy(self) -> bool:
+        """A write is still in progress on the thread."""
+        return self._thread is not None and self._thread.is_alive()
+
+    def save(self, directory, state, iteration: int, success_at, extra: dict, config_dict,
+             skip_if_busy: bool = False) -> bool:
+        """Writes (or starts writing) ``state`` as :func:`save_checkpoint` does; False where it
+        skipped it (``skip_if_busy`` while a write is in progress)."""
         import threading
 
+        if skip_if_busy and self.busy:
+            return False
         self.wait()
         leaves = _host_leaves(state)
         job = (directory, leaves, _metadata(iteration, success_at, extra, config_dict,
                                             len(leaves)))
         if not self.background:
             self._write(*job)
-            return
+            return True
         self._thread = threading.Thread(target=self._write_noting_error, args=job,
                                         name="kdpp-checkpoint", daemon=True)
         self._thread.start()
+        return True
 
     def _write(self, directory, leaves, meta):
         _write_checkpoint(directory, leaves, meta)
@@ -388,13 +458,24 @@ class CheckpointWriter:
         except BaseException as e:  # raised again by wait(), in the caller's thread
             self._error = e
 
-    def wait(self) -> None:
+    def wait(self, quiet: bool = False) -> None:
+        """Returns once the write in progress, if any, is on disk; raises its error, or with
+        ``quiet`` (while another error is on its way) prints it as a warning."""
         if self._thread is not None:
             self._thread.join()
             self._thread = None
         if self._error is not None:
             error, self._error = self._error, None
-            raise error
+            if not quiet:
+                raise error
+            print(f"kdpp-train: warning: a checkpoint could not be written "
+                  f"({type(error).__name__}: {error})", file=sys.stderr, flush=True)
+
+    def abandon(self) -> None:
+        """Stops waiting for the write in progress (its thread ends with the process, leaving at
+        most a temporary file; the newest whole checkpoint stays as it was)."""
+        self._thread = None
+        self._error = None
 
 
 #: whether :class:`CheckpointWriter` writes in the background, by JAX backend (others: True)

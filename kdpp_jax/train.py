@@ -466,7 +466,9 @@ def train(cfg: Config, out_dir: Path, label: str | None = "kdpp", quiet: bool = 
     A checkpoint is saved to ``out_dir`` after every ``checkpoint_every`` iterations (1: every
     one, the default; 0: only on a signal), and always at the last iteration (but where the
     seeds of a ``"sequential"`` learner run as sub-runs, which keep none once completed: see
-    :func:`_train_seed_by_seed`). With ``resume``,
+    :func:`_train_seed_by_seed`). Off a CPU they are written in the background, and one due while
+    the previous is still being written is skipped
+    (:class:`kdpp_jax.checkpoint.CheckpointWriter`). With ``resume``,
     training continues from the newest good checkpoint there
     (:func:`kdpp_jax.checkpoint.load_latest_checkpoint`; a
     config mismatch raises :class:`ConfigError` unless ``force``). SIGINT (Ctrl-C) or SIGTERM (what
@@ -655,13 +657,15 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
             # the sample store's block layout depends on the device count (see Learner)
             "devices": int(getattr(learner, "devices", 1)),
         }
-        writer.save(out_dir, state, t + 1, success_at, extra, config_dict)
+        # a checkpoint due mid-run is skipped while the one before is still being written
+        writer.save(out_dir, state, t + 1, success_at, extra, config_dict,
+                    skip_if_busy=not (done or stop))
         if done or stop:  # on disk before the run reports it or stops
             writer.wait()
         if stop:
             raise Interrupted(t + 1, stop[0])
 
-    # off a CPU the packing and writing of a checkpoint overlap the next iteration (README,
+    # off a CPU the packing and writing of a checkpoint overlap the next iterations (README,
     # "Checkpoints"); a sequential learner's N x N state is written where it is, with no copy
     writer = CheckpointWriter(BACKGROUND.get(jax.default_backend(), True) and not sequential,
                               on_saved=lambda t: last_saved.__setitem__(0, t))
@@ -685,6 +689,9 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
             print(f"{label}: note: with the state-kernel matrix {e}; streaming the kernel "
                   f"instead (algo.state_gram = 'auto'; 'stream' asks for it)")
             state, success_at = run()
+    except KeyboardInterrupt:  # a second signal: stop at once (a write in progress is left
+        writer.abandon()       # unfinished; the newest whole checkpoint on disk stays)
+        raise
     except DoesNotFit as e:
         n = learner.config.store_capacity
         f = int(getattr(learner, "feature_count", 0))
@@ -692,6 +699,9 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
             f"{cfg.algo.name}: the dual system over {n} stored samples fits algo.max_dual_gb = "
             f"{cfg.algo.max_dual_gb:g} GB by its estimate, but {e}", f,
             f * f * learner.dtype.itemsize, n, e.need), resume)
+    except BaseException:  # a fault mid-run: a write in progress finishes; the fault is reported
+        writer.wait(quiet=True)
+        raise
     finally:
         try:
             writer.wait()
@@ -983,7 +993,8 @@ def parse_args(argv):
                    help="with --resume: accept a checkpoint written with another config")
     p.add_argument("--checkpoint-every", type=int, default=1, metavar="N",
                    help="save the full learner state every N iterations (default 1; 0: only at "
-                        "the end and on Ctrl-C)")
+                        "the end and on Ctrl-C; off a CPU in the background, skipping one due "
+                        "while the previous is still being written)")
     p.add_argument("--compile-cache", metavar="DIR",
                    help="JAX's persistent compilation cache, so that running a config again "
                         "skips most of the first iteration's compilation (default: "

@@ -154,6 +154,57 @@ def test_packed_leaves_read_back_bit_for_bit_and_smaller(tmp_path):
         assert np.ascontiguousarray(b).tobytes() == np.ascontiguousarray(a).tobytes(), name
 
 
+@pytest.mark.parametrize("small", [False, True], ids=["default-tiles", "tiny-tiles"])
+def test_random_padded_leaves_round_trip(tmp_path, monkeypatch, small):
+    """Random leaves of every rank and kind, padded or not, zero-dimensional ones too, written
+    and read back: the same bits, with the library's tile sizes and with tiles so small that
+    every streamed path (row pieces, triangle blocks, mirrored tiles) runs."""
+    from kdpp_jax import checkpoint as ckm
+
+    monkeypatch.setattr(ckm, "PACK_MIN_BYTES", 1)
+    if small:
+        for name, value in (("PACK_TILE", 7), ("PACK_ROWS", 3), ("SMALL_TRIANGLE", 2),
+                            ("PACK_PIECE_BYTES", 16)):
+            monkeypatch.setattr(ckm, name, value)
+    rng = np.random.default_rng(11)
+    leaves, kinds = [], set()
+    for _ in range(150):
+        ndim = int(rng.integers(0, 5))
+        shape = tuple(int(n) for n in rng.integers(1, 9, ndim))
+        if ndim >= 2 and rng.random() < 0.6:
+            shape = shape[:-1] + (shape[-2],)
+        dtype = rng.choice([np.float64, np.float32, np.float16, np.int32, np.uint8, bool])
+        a = np.zeros(shape, dtype)
+        if ndim >= 2 and shape[-1] == shape[-2] and rng.random() < 0.4:
+            a[...] = np.eye(shape[-1], dtype=dtype)
+        box = tuple(slice(0, int(rng.integers(0, n + 1))) for n in shape)
+        fill = rng.standard_normal(a[box].shape) * 3
+        a[box] = fill.astype(dtype) if dtype is not bool else fill > 0
+        if ndim >= 2 and shape[-1] == shape[-2]:
+            form = rng.integers(0, 3)
+            if form == 1:
+                a = np.tril(a)
+            elif form == 2:
+                a = a + np.swapaxes(a, -1, -2) if dtype is not bool else a | np.swapaxes(a, -1, -2)
+        if a.dtype.kind == "f" and a.size > 2:
+            flat = a.reshape(-1)
+            flat[int(rng.integers(0, a.size))] = -0.0
+            flat[int(rng.integers(0, a.size))] = np.nan
+        layout = ckm.leaf_layout(a)
+        kinds.add(None if layout is None else (layout["pad"], layout["triangle"]))
+        leaves.append(a)
+    layouts = [ckm.leaf_layout(a) for a in leaves]
+    with open(tmp_path / "ckpt-00001.npz", "wb") as f:
+        ckm._write_npz(f, leaves, layouts, {"format_version": 2, "num_leaves": len(leaves),
+                                            "layout": layouts})
+    _, back = ckm._read(tmp_path / "ckpt-00001.npz")
+    for a, b in zip(leaves, back, strict=True):
+        assert b.dtype == a.dtype and b.shape == a.shape
+        assert b.tobytes() == np.ascontiguousarray(a).tobytes()
+    assert {("zeros", "lower"), ("eye", "lower"), ("zeros", "symmetric"), ("zeros", None),
+            None} <= kinds
+
+
 def test_a_format_1_checkpoint_still_resumes(tmp_path, learner_state):
     """Checkpoints written before packing (format 1: every leaf as it is, ``numpy.savez``) read
     back as they were written."""
@@ -448,11 +499,12 @@ def test_a_background_run_writes_what_a_foreground_one_does(tmp_path, reference)
     ref = reference()
     assert rows(out) == ref["rows"] and summary(out) == ref["summary"]
     done = ref["summary"]["iterations_run"]
-    assert [t for t, _ in list_checkpoints(out)] == [done - 1, done]
-    assert not list(out.glob(".ckpt-*"))
+    kept = [t for t, _ in list_checkpoints(out)]  # one due mid-run may have been skipped
+    assert kept[-1] == done and len(kept) == 2 and not list(out.glob(".ckpt-*"))
 
 
-def test_the_background_writer_keeps_order_snapshots_and_errors(tmp_path, learner_state):
+def test_the_background_writer_keeps_order_snapshots_and_errors(tmp_path, learner_state,
+                                                                 capsys):
     """``CheckpointWriter(background=True)``: each save holds the state and metadata as they were
     when it was called, writes keep their order, and a failed write raises from ``wait``."""
     from kdpp_jax.checkpoint import CheckpointWriter
@@ -478,6 +530,30 @@ def test_the_background_writer_keeps_order_snapshots_and_errors(tmp_path, learne
         writer.wait()
     writer.wait()  # the error is raised once
     assert saved == [1, 2, 3]
+    writer.save(blocked, state, 4, [None, None], {}, cfg.to_dict())
+    writer.wait(quiet=True)  # while another error is on its way: a warning, not a raise
+    assert "a checkpoint could not be written" in capsys.readouterr().err
+    # a save due while a write is in progress is skipped when asked, and takes no copy
+    import threading
+    release = threading.Event()
+    writer = CheckpointWriter(background=True, on_saved=lambda t: release.wait(30))
+    assert writer.save(d, state, 5, [None, None], {}, cfg.to_dict())
+    assert writer.busy
+    assert not writer.save(d, state, 6, [None, None], {}, cfg.to_dict(), skip_if_busy=True)
+    release.set()
+    writer.wait()
+    assert writer.save(d, state, 8, [None, None], {}, cfg.to_dict(), skip_if_busy=True)
+    writer.wait()
+    # a second signal abandons a write in progress: wait() then returns at once
+    release.clear()
+    writer.save(d, state, 9, [None, None], {}, cfg.to_dict())
+    thread = writer._thread
+    writer.abandon()
+    writer.wait()
+    assert thread.is_alive() and not writer.busy
+    release.set()
+    thread.join(30)
+    assert [t for t, _ in list_checkpoints(d)] == [8, 9]  # the newest two; 9 finished alone
 
 
 def test_sigterm_saves_like_sigint(tmp_path):
