@@ -87,15 +87,26 @@ def _read_keys(config: dict) -> dict:
     return {**config, "algo": {k: v for k, v in algo.items() if k == "name" or k in read}}
 
 
+def _header_bytes(dtype, shape) -> bytes:
+    """What the digest hashes before an array's bytes: its dtype and shape (a 0-d array's as one
+    element's, as the first format hashed it)."""
+    return f"{np.dtype(dtype).str}{tuple(shape) or (1,)};".encode()
+
+
+def _meta_bytes(meta_without_digest: dict) -> bytes:
+    """What the digest hashes after the arrays."""
+    return json.dumps(meta_without_digest, sort_keys=True).encode()
+
+
 def _digest(leaves, meta_without_digest: dict) -> str:
     h = hashlib.sha256()
     for leaf in leaves:
         a = np.ascontiguousarray(leaf)
-        h.update(f"{a.dtype.str}{a.shape};".encode())
+        h.update(_header_bytes(a.dtype, a.shape))
         # the array's own buffer, not a.tobytes(): the same bytes without a copy (a 7.5 GB DPP
         # factor's copy took a resumed arm10 run from 18.3 to 23.5 GB resident)
         h.update(a.reshape(-1).view(np.uint8))
-    h.update(json.dumps(meta_without_digest, sort_keys=True).encode())
+    h.update(_meta_bytes(meta_without_digest))
     return h.hexdigest()
 
 
@@ -213,23 +224,19 @@ def _packed_pieces(a: np.ndarray, layout: dict | None):
     :data:`SMALL_TRIANGLE`), else a tile, a row or a block of :data:`PACK_ROWS` triangle rows at
     a time; an unpacked leaf, and whole rows of a box, as slices of the leaf's own memory."""
     a = np.ascontiguousarray(a)  # (the host leaves are; a copy only for another order)
-    if layout is None:
-        flat = a.reshape(-1).view(np.uint8)
+    box = None if layout is None else layout["box"]
+    sub = a if layout is None else a[tuple(slice(0, n) for n in box)]
+    if layout is None or a.ndim == 1:  # contiguous: slices of its own bytes
+        flat = sub.reshape(-1).view(np.uint8)
         for i in range(0, flat.size, PACK_PIECE_BYTES):
             yield flat[i:i + PACK_PIECE_BYTES]
         return
-    box = layout["box"]
-    sub = a[tuple(slice(0, n) for n in box)]
     k = box[-1]
     if layout["triangle"] is None and sub.nbytes <= PACK_PIECE_BYTES:
         yield np.ascontiguousarray(sub)
     elif layout["triangle"] is not None and sub.nbytes <= PACK_PIECE_BYTES and k <= SMALL_TRIANGLE:
         rows, cols = np.tril_indices(k)
         yield sub[..., rows, cols]
-    elif a.ndim == 1:
-        flat = sub.view(np.uint8)
-        for i in range(0, flat.size, PACK_PIECE_BYTES):
-            yield flat[i:i + PACK_PIECE_BYTES]
     else:
         nr, nc = box[-2], box[-1]
         for idx in np.ndindex(*box[:-2]):
@@ -287,14 +294,12 @@ def _write_npz(f, leaves, layouts, meta: dict) -> None:
                 np.lib.format.write_array_header_2_0(fid, {
                     "descr": np.lib.format.dtype_to_descr(a.dtype), "fortran_order": False,
                     "shape": tuple(shape)})
-                # the shape _digest reads back (a 0-d leaf as one element, as it hashes it)
-                hashed = np.ascontiguousarray(a).shape if layout is None else tuple(shape)
-                h.update(f"{a.dtype.str}{hashed};".encode())
+                h.update(_header_bytes(a.dtype, shape))
                 for piece in _packed_pieces(a, layout):
                     piece = piece.reshape(-1).view(np.uint8)
                     fid.write(piece)
                     h.update(piece)
-        h.update(json.dumps(meta, sort_keys=True).encode())
+        h.update(_meta_bytes(meta))
         meta["sha256"] = h.hexdigest()
         with zf.open("meta.npy", "w", force_zip64=True) as fid:
             np.lib.format.write_array(fid, np.frombuffer(json.dumps(meta).encode(), np.uint8))
@@ -351,23 +356,20 @@ def write_atomic(path, write) -> None:
     _fsync_dir(path.parent)
 
 
-def _host_leaves(state) -> list:
-    """The state's leaves on the host, in ``jax.tree_util.tree_flatten`` order."""
+def _snapshot(state, iteration: int, success_at, extra: dict, config_dict) -> tuple:
+    """``(leaves, meta)``: the state's leaves on the host (``jax.tree_util.tree_flatten`` order)
+    and the checkpoint's metadata as JSON values, so later changes to the caller's lists are not
+    in it."""
     import jax
 
-    return [np.asarray(x) for x in jax.tree_util.tree_flatten(jax.device_get(state))[0]]
-
-
-def _metadata(iteration: int, success_at, extra: dict, config_dict, num_leaves: int) -> dict:
-    """The checkpoint's metadata, as JSON values (so later changes to the caller's lists are not
-    in it)."""
-    return {
+    leaves = [np.asarray(x) for x in jax.tree_util.tree_flatten(jax.device_get(state))[0]]
+    return leaves, {
         "format_version": FORMAT_VERSION,
         "iteration": int(iteration),
         "success_at": [None if s is None else int(s) for s in success_at],
         "extra": _normalize(extra),
         "config": _normalize(config_dict),
-        "num_leaves": num_leaves,
+        "num_leaves": len(leaves),
     }
 
 
@@ -395,9 +397,8 @@ def _write_checkpoint(directory, leaves: list, meta: dict) -> Path:
 
 def save_checkpoint(directory, state, iteration: int, success_at, extra: dict, config_dict) -> Path:
     """Writes ``state`` after ``iteration`` completed iterations; returns the checkpoint's path."""
-    leaves = _host_leaves(state)
-    return _write_checkpoint(directory, leaves,
-                             _metadata(iteration, success_at, extra, config_dict, len(leaves)))
+    return _write_checkpoint(directory, *_snapshot(state, iteration, success_at, extra,
+                                                   config_dict))
 
 
 class CheckpointWriter:
@@ -436,9 +437,7 @@ class CheckpointWriter:
         if skip_if_busy and self.busy:
             return False
         self.wait()
-        leaves = _host_leaves(state)
-        job = (directory, leaves, _metadata(iteration, success_at, extra, config_dict,
-                                            len(leaves)))
+        job = (directory, *_snapshot(state, iteration, success_at, extra, config_dict))
         if not self.background:
             self._write(*job)
             return True

@@ -657,12 +657,12 @@ def _train(cfg, out_dir, label, quiet, resume, force, stop, last_saved, checkpoi
             # the sample store's block layout depends on the device count (see Learner)
             "devices": int(getattr(learner, "devices", 1)),
         }
-        # a checkpoint due mid-run is skipped while the one before is still being written
+        # a checkpoint due mid-run is skipped while the one before is still being written; the
+        # last one is on disk before the run reports it (the wait below) or stops
         writer.save(out_dir, state, t + 1, success_at, extra, config_dict,
                     skip_if_busy=not (done or stop))
-        if done or stop:  # on disk before the run reports it or stops
-            writer.wait()
         if stop:
+            writer.wait()
             raise Interrupted(t + 1, stop[0])
 
     # off a CPU the packing and writing of a checkpoint overlap the next iterations (README,

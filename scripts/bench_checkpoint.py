@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
+import os
 import sys
 import tempfile
 import time
@@ -31,6 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from kdpp_jax import checkpoint as ck  # noqa: E402
+from kdpp_jax.train import cpu_model  # noqa: E402
 
 
 def synthetic_leaves(seeds, capacity, points, samples, store, inverse, seed=0):
@@ -103,14 +104,7 @@ def main(argv=None):
     raw = sum(a.nbytes for a in leaves)
     meta = {"iteration": 1, "success_at": [], "extra": {}, "config": {},
             "num_leaves": len(leaves)}
-    machine = platform.processor() or platform.machine()
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                machine = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    machine = f"{cpu_model()} ({os.cpu_count()} cores)"  # the host packs and writes
     print(f"{source}: {len(leaves)} leaves, {raw / 1e6:.1f} MB; {machine}")
     times = {"format 1": {"write": [], "read": []}, "format 2": {"write": [], "read": []}}
     sizes = {}
