@@ -17,7 +17,9 @@ to static capacities, so this is most of their bytes: the state of ``configs/arm
 seeds after 23 iterations, 696 MB as it is, packs to about 210 MB (README, "Checkpoints").
 Every test is on the bits, so a packed leaf reads back bit for bit (NaN, -0.0 included). The
 packing streams into the file: a stored array of at most :data:`PACK_PIECE_BYTES` is copied out
-whole, a larger one in tiles and rows, so no packed copy of a large leaf is made.
+whole, a larger one in tiles and rows, so no packed copy of a large leaf is made. Off a CPU a
+large leaf is first cut past its padding on the device (:data:`DEVICE_TRIM`), so that only its
+leading part is copied to the host; the file is the same.
 """
 
 from __future__ import annotations
@@ -164,9 +166,13 @@ def _is_symmetric(bits: np.ndarray, k: int) -> bool:
                for b in range(nb) for r0 in range(0, k, n) for c0 in range(0, r0 + 1, n))
 
 
-def leaf_layout(a: np.ndarray) -> dict | None:
+def leaf_layout(a: np.ndarray, pad: str | None = None, shape=None) -> dict | None:
     """How :func:`save_checkpoint` stores the leaf ``a``: None for as it is (a small or exotic
     leaf, or one with nothing to trim), else ``{"shape", "pad", "box", "triangle"}``.
+
+    With ``shape``, ``a`` is the leading part of a leaf of that shape that equals the padding
+    ``pad`` everywhere else (a leaf :func:`_trimmed_on_device` trimmed), and the layout is the
+    whole leaf's.
 
     ``pad`` is what ``a`` equals outside its leading box ``a[:box[0], :box[1], ...]``: ``"zeros"``,
     or ``"eye"`` (the identity on the last two axes, tried for a square leaf whose last element is
@@ -175,14 +181,16 @@ def leaf_layout(a: np.ndarray) -> dict | None:
     triangular (the factor, its inverse) or symmetric (``P P^T``); then only each lower triangle is
     stored. Every comparison is on the bits, a tile of at most :data:`PACK_TILE` elements at a
     time, so no mask of the leaf's size is made."""
-    if (a.ndim == 0 or a.nbytes < PACK_MIN_BYTES or a.dtype.kind not in "biuf"
-            or a.dtype.itemsize not in (1, 2, 4, 8)):
+    full = tuple(a.shape if shape is None else shape)
+    if (a.ndim == 0 or int(np.prod(full)) * a.dtype.itemsize < PACK_MIN_BYTES
+            or a.dtype.kind not in "biuf" or a.dtype.itemsize not in (1, 2, 4, 8)):
         return None
     bits = _as_matrices(_bits(a))
     nb, nr, nc = bits.shape
-    square = a.ndim >= 2 and nr == nc
+    square = a.ndim >= 2 and full[-2] == full[-1]
     one = _bits(np.ones(1, a.dtype))[0]
-    pad = "eye" if square and bits[-1, -1, -1] == one else "zeros"
+    if pad is None:
+        pad = "eye" if square and bits[-1, -1, -1] == one else "zeros"
     rows_any = np.zeros((nb, nr), bool)
     cols_any = np.zeros(nc, bool)
     for b0, b1, r0, r1, c0, c1 in _tiles(nb, nr, nc):
@@ -206,9 +214,9 @@ def leaf_layout(a: np.ndarray) -> dict | None:
         if k > 1:
             triangle = ("lower" if _is_lower(bits, k)
                         else "symmetric" if _is_symmetric(bits, k) else None)
-    if box == list(a.shape) and triangle is None:
+    if box == list(full) and triangle is None:
         return None
-    return {"shape": list(a.shape), "pad": pad, "box": box, "triangle": triangle}
+    return {"shape": list(full), "pad": pad, "box": box, "triangle": triangle}
 
 
 def _stored_shape(layout: dict) -> tuple:
@@ -356,13 +364,119 @@ def write_atomic(path, write) -> None:
     _fsync_dir(path.parent)
 
 
-def _snapshot(state, iteration: int, success_at, extra: dict, config_dict) -> tuple:
-    """``(leaves, meta)``: the state's leaves on the host (``jax.tree_util.tree_flatten`` order)
-    and the checkpoint's metadata as JSON values, so later changes to the caller's lists are not
-    in it."""
+class Trimmed(NamedTuple):
+    """A host leaf copied without its padding: ``box`` is the leaf's leading part, and the leaf
+    (of ``shape``) equals its padding ``pad`` (``"zeros"`` or ``"eye"``) everywhere else."""
+    box: np.ndarray
+    shape: tuple
+    pad: str
+
+
+#: whether a checkpoint's large leaves lose their padding on the device before their copy to the
+#: host, by JAX backend (others: True). Off a CPU the copy is the cost: ten hand seeds' state is
+#: about 9 GB, mostly padding, and ``jax.device_get`` of it took about 4 s after each 5.2 s
+#: iteration on an H200 (docs/performance.md, "Checkpoints"); on the CPU the host leaves are the
+#: device buffers themselves, with nothing to copy
+DEVICE_TRIM = {"cpu": False}
+#: leaves of fewer bytes are copied as they are
+TRIM_MIN_BYTES = 1 << 22
+#: a trimmed leaf keeps a multiple of this many rows and columns (few shapes, so few slicing
+#: programs), the exact box is found on the host as for any leaf
+TRIM_UNIT = 256
+#: a leaf is cut where the part kept is at most this fraction of it (else copied whole: the cut
+#: would save little and hold nearly a second copy on the device)
+TRIM_MAX_FRACTION = 0.5
+
+
+def _padding_extents(x):
+    """``[rows, cols, eye]`` of the device array ``x`` (at least 1-D), as :func:`leaf_layout`
+    sees it: ``x`` equals its padding (the identity on its last two axes where it is square and
+    its last element is 1, else zeros) outside its first ``rows`` x ``cols`` on its last two axes
+    (a 1-D ``x``: outside its first ``cols``); compared on the bits."""
+    import jax.numpy as jnp
+    from jax import lax
+
+    u = jnp.dtype(f"uint{8 * x.dtype.itemsize}")
+    bits = lax.bitcast_convert_type(x, u)
+    bits = bits.reshape(1, 1, -1) if x.ndim == 1 else bits.reshape(-1, *x.shape[-2:])
+    _, nr, nc = bits.shape
+    one = lax.bitcast_convert_type(jnp.ones((), x.dtype), u)
+    eye = jnp.bool_(False)
+    pad = jnp.zeros((), u)
+    if x.ndim >= 2 and nr == nc:
+        eye = bits[-1, -1, -1] == one
+        diagonal = lax.broadcasted_iota(jnp.int32, (nr, nc), 0) == lax.broadcasted_iota(
+            jnp.int32, (nr, nc), 1)
+        pad = jnp.where(eye & diagonal, one, pad)
+    differ = bits != pad
+
+    def extent(flags):
+        return jnp.max(jnp.where(flags, jnp.arange(1, flags.size + 1), 0))
+
+    return jnp.stack([extent(differ.any(axis=(0, 2))), extent(differ.any(axis=(0, 1))),
+                      eye.astype(jnp.int32)])
+
+
+_PADDING_EXTENTS = []  # the jitted _padding_extents, made on first use
+
+
+def _trimmed_on_device(leaves) -> list:
+    """The host copies of ``leaves``: each large device leaf copied as its leading part past its
+    padding on its last two axes (rounded up to :data:`TRIM_UNIT`), as a :class:`Trimmed`, where
+    that part is at most :data:`TRIM_MAX_FRACTION` of it; the rest as they are. One pass over
+    each leaf on the device, then the cut leaves copied one at a time (so that one cut part at a
+    time is held there besides the state) and the rest in one copy."""
     import jax
 
-    leaves = [np.asarray(x) for x in jax.tree_util.tree_flatten(jax.device_get(state))[0]]
+    if not _PADDING_EXTENTS:
+        _PADDING_EXTENTS.append(jax.jit(_padding_extents))
+    which = [i for i, x in enumerate(leaves)
+             if isinstance(x, jax.Array) and x.ndim >= 1 and x.size > 0
+             and x.dtype.kind in "iuf" and x.dtype.itemsize in (1, 2, 4, 8)
+             and x.nbytes >= max(TRIM_MIN_BYTES, PACK_MIN_BYTES)]  # (smaller: stored whole)
+    extents = jax.device_get([_PADDING_EXTENTS[0](leaves[i]) for i in which])
+
+    def kept(n, size):
+        return min(size, max(1, -(-int(n) // TRIM_UNIT)) * TRIM_UNIT)
+
+    host = {}
+    for i, (rows, cols, eye) in zip(which, extents):
+        x = leaves[i]
+        if x.ndim == 1:
+            box = (kept(cols, x.shape[0]),)
+        elif x.shape[-2] == x.shape[-1]:
+            box = (kept(max(rows, cols), x.shape[-1]),) * 2
+        else:
+            box = (kept(rows, x.shape[-2]), kept(cols, x.shape[-1]))
+        if np.prod(box) <= TRIM_MAX_FRACTION * np.prod(x.shape[-len(box):]):
+            part = np.asarray(jax.device_get(x[(Ellipsis, *(slice(0, n) for n in box))]))
+            host[i] = Trimmed(part, tuple(x.shape), "eye" if eye else "zeros")
+    rest = [i for i in range(len(leaves)) if i not in host]
+    host.update(zip(rest, (np.asarray(h) for h in jax.device_get([leaves[i] for i in rest]))))
+    return [host[i] for i in range(len(leaves))]
+
+
+def _layout_of(leaf) -> dict | None:
+    """:func:`leaf_layout` of a host leaf or a :class:`Trimmed` one (whose box is stored, at
+    worst as it is)."""
+    if not isinstance(leaf, Trimmed):
+        return leaf_layout(leaf)
+    layout = leaf_layout(leaf.box, leaf.pad, leaf.shape)
+    return layout or {"shape": list(leaf.shape), "pad": leaf.pad, "box": list(leaf.box.shape),
+                      "triangle": None}
+
+
+def _snapshot(state, iteration: int, success_at, extra: dict, config_dict) -> tuple:
+    """``(leaves, meta)``: the state's leaves on the host (``jax.tree_util.tree_flatten`` order;
+    a large one as a :class:`Trimmed` where :data:`DEVICE_TRIM` says so) and the checkpoint's
+    metadata as JSON values, so later changes to the caller's lists are not in it."""
+    import jax
+
+    leaves = jax.tree_util.tree_flatten(state)[0]
+    if DEVICE_TRIM.get(jax.default_backend(), True):
+        leaves = _trimmed_on_device(leaves)
+    else:
+        leaves = [np.asarray(x) for x in jax.device_get(leaves)]
     return leaves, {
         "format_version": FORMAT_VERSION,
         "iteration": int(iteration),
@@ -378,7 +492,8 @@ def _write_checkpoint(directory, leaves: list, meta: dict) -> Path:
     :data:`KEEP` checkpoints and removes temporaries of killed writes."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
-    layouts = [leaf_layout(a) for a in leaves]
+    layouts = [_layout_of(a) for a in leaves]
+    leaves = [a.box if isinstance(a, Trimmed) else a for a in leaves]
     meta = dict(meta, layout=layouts)
     final = checkpoint_path(directory, meta["iteration"])
     write_atomic(final, lambda f: _write_npz(f, leaves, layouts, meta))

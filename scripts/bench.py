@@ -516,12 +516,13 @@ def bench_update(quick: bool) -> list[dict]:
     # new points a step (of both the P P^T update and the inverse's extension)
     wide = 4 * int(inputs64["chunk"])
     # ``configs/hand.toml``'s learner: its 6144 slots, of which the regression takes the leading
-    # block that holds the points (3840 of them for about 3750 points: 8 sizes, 768 apart)
-    hand_capacity = 1024 if quick else 6144
+    # block that holds the points (3840 of them for about 3750 points: 8 sizes, 768 apart), and
+    # its chunks of 2560 stored samples (the 5000 in two chunks instead of three)
+    hand_capacity, hand_chunk = (1024, 320) if quick else (6144, 2560)
     variants = [(jnp.float64, "highest", "xla", None, None, False, None),
                 (jnp.float64, "highest", "xla", None, None, True, None),
                 (jnp.float64, "highest", "xla", 512, None, True, None),
-                (jnp.float64, "highest", "xla", 512, None, True, hand_capacity),
+                (jnp.float64, "highest", "xla", 512, hand_chunk, True, hand_capacity),
                 (jnp.float64, "highest", "xla", 512, None, False, None),
                 (jnp.float32, "highest", "xla", None, None, False, None),
                 (jnp.float32, "highest", "xla", None, wide, False, None),

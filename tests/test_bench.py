@@ -480,6 +480,32 @@ def test_checkpoint_bench_writes_both_formats_and_checks_them(tmp_path, capsys):
         bck.main([])
 
 
+def test_checkpoint_bench_from_the_device_trims_there(tmp_path, capsys, monkeypatch, restore_x64):
+    """bench_checkpoint --device: the third variant's large leaves are trimmed on the device (the
+    host copy smaller), and all three read back bit for bit."""
+    import json
+
+    import bench_checkpoint as bck
+
+    from kdpp_jax import checkpoint as ckm
+
+    monkeypatch.setattr(ckm, "TRIM_MIN_BYTES", 1)
+    monkeypatch.setattr(ckm, "TRIM_UNIT", 16)
+    trimmed = []
+    monkeypatch.setattr(bck, "trimmed_host_copy", lambda leaves: trimmed.append(
+        ckm._trimmed_on_device(leaves)) or trimmed[-1])
+    out = tmp_path / "ck.json"
+    bck.main(["--synthetic", "--seeds", "2", "--capacity", "128", "--points", "70", "--samples",
+              "300", "--store", "1000", "--inverse", "--device", "--rounds", "1", "--json",
+              str(out)])
+    saved = json.loads(out.read_text())
+    assert saved["sizes"]["format 2, trimmed"] == saved["sizes"]["format 2"]
+    assert all(len(t["copy"]) == 1 for t in saved["times"].values())
+    host = trimmed[0]
+    assert [h.box.shape for h in host if isinstance(h, ckm.Trimmed)][:3] == [(2, 80, 80)] * 3
+    assert "all read back bit for bit" in capsys.readouterr().out
+
+
 def test_profile_reads_instructions_and_stacks_from_hlo_text():
     """profile_iteration's HLO parsing: tuple shapes and opcodes, the stack-frame tables as
     jaxlib writes them (each parent named one past its id, a root's as 1) and in the other

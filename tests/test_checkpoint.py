@@ -205,6 +205,54 @@ def test_random_padded_leaves_round_trip(tmp_path, monkeypatch, small):
             None} <= kinds
 
 
+@pytest.mark.parametrize("unit", [1, 8, 256])
+def test_leaves_trimmed_on_the_device_make_the_same_file(tmp_path, monkeypatch, x64, unit):
+    """A checkpoint whose leaves lost their padding on the device before their host copy (a
+    GPU's way) is the same file, entry for entry, as one of the whole leaves: the padding found on
+    the device is the one the host finds (identity or zeros, on the bits; -0.0 and NaN are not
+    padding), whatever the rows kept past it."""
+    import zipfile
+
+    from kdpp_jax import checkpoint as ckm
+
+    leaves = dict(_padded_leaves())
+    rng = np.random.default_rng(5)
+    eye_at_end = np.zeros((3, 64, 64), np.float32)  # the last element 1, the rest not the identity
+    eye_at_end[:, -1, -1], eye_at_end[0, :5, :5] = 1, rng.standard_normal((5, 5))
+    wide = np.zeros((70, 700), np.int16)
+    wide[:9, :300] = rng.integers(-5, 5, (9, 300))
+    leaves.update(eye_at_end=eye_at_end, wide=wide, full_eye=np.eye(300),
+                  last_row=np.pad(rng.standard_normal((2, 1, 80)), ((0, 0), (79, 0), (0, 0))))
+    state = {k: jax.numpy.asarray(v) for k, v in leaves.items()}
+    monkeypatch.setattr(ckm, "TRIM_MIN_BYTES", 1)
+    monkeypatch.setattr(ckm, "TRIM_UNIT", unit)
+    backend = jax.default_backend()
+    monkeypatch.setitem(ckm.DEVICE_TRIM, backend, True)
+    host, _ = ckm._snapshot(state, 1, [None], {}, {})
+    trimmed = {k for k, h in zip(sorted(leaves), host) if isinstance(h, ckm.Trimmed)}
+    if unit == 1:
+        assert {"factor", "gram", "store", "counts", "wide"} <= trimmed
+        assert host[sorted(leaves).index("factor")].box.shape == (2, 40, 40)
+    # nothing past the last row to cut, too small, more than TRIM_MAX_FRACTION kept
+    assert not {"full", "last_row", "small", "minus_zero"} & trimmed
+    for name, h in zip(sorted(leaves), host):
+        whole = leaves[name]
+        if isinstance(h, ckm.Trimmed):
+            assert h.shape == whole.shape and h.box.shape != whole.shape
+            assert h.box.shape[:-2] == whole.shape[:-2]
+            assert h.pad == ("eye" if name in ("factor", "eye_at_end", "full_eye") else "zeros")
+    on_device = ckm.save_checkpoint(tmp_path / "trim", state, 1, [None], EXTRA, {})
+    monkeypatch.setitem(ckm.DEVICE_TRIM, backend, False)
+    on_host = ckm.save_checkpoint(tmp_path / "whole", state, 1, [None], EXTRA, {})
+    with zipfile.ZipFile(on_device) as a, zipfile.ZipFile(on_host) as b:  # (their times differ)
+        assert a.namelist() == b.namelist()
+        for name in a.namelist():
+            assert a.read(name) == b.read(name), name
+    _, back = ckm._read(on_device)
+    for name, b in zip(sorted(leaves), back):
+        assert b.tobytes() == np.ascontiguousarray(leaves[name]).tobytes(), name
+
+
 def test_a_format_1_checkpoint_still_resumes(tmp_path, learner_state):
     """Checkpoints written before packing (format 1: every leaf as it is, ``numpy.savez``) read
     back as they were written."""
@@ -346,9 +394,12 @@ def test_grid_baseline_keys_do_not_stop_a_kdpp_resume(tmp_path, learner_state):
 # --- the command line ---------------------------------------------------------------------------
 
 
-# kdpp-train with its checkpoints written in the background on the CPU too, as on a GPU
+# kdpp-train with its checkpoints made as on a GPU on the CPU too: written in the background,
+# the leaves trimmed before their host copy (every one packed: the tiny config's are small)
 BACKGROUND_MAIN = ("import sys; from kdpp_jax import checkpoint; checkpoint.BACKGROUND['cpu'] = "
-                   "True; from kdpp_jax.train import main; sys.exit(main(sys.argv[1:]))")
+                   "True; checkpoint.DEVICE_TRIM['cpu'] = True; checkpoint.TRIM_MIN_BYTES = 0; "
+                   "checkpoint.PACK_MIN_BYTES = 1; checkpoint.TRIM_UNIT = 8; "
+                   "from kdpp_jax.train import main; sys.exit(main(sys.argv[1:]))")
 
 
 def start(args, out_dir, log_name, background=False):
