@@ -376,7 +376,8 @@ class Trimmed(NamedTuple):
 #: host, by JAX backend (others: True). Off a CPU the copy is the cost: ten hand seeds' state is
 #: about 9 GB, mostly padding, and ``jax.device_get`` of it took about 4 s after each 5.2 s
 #: iteration on an H200 (docs/performance.md, "Checkpoints"); on the CPU the host leaves are the
-#: device buffers themselves, with nothing to copy
+#: device buffers themselves, with nothing to copy, and the pass costs (ten arm4 seeds' synthetic
+#: state written in 1.05 against 0.76 s on the 2-core AMD EPYC, `bench_checkpoint.py --device`)
 DEVICE_TRIM = {"cpu": False}
 #: leaves of fewer bytes are copied as they are
 TRIM_MIN_BYTES = 1 << 22
