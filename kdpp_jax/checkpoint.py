@@ -24,6 +24,7 @@ leading part is copied to the host; the file is the same.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -418,7 +419,18 @@ def _padding_extents(x):
                       eye.astype(jnp.int32)])
 
 
-_PADDING_EXTENTS = []  # the jitted _padding_extents, made on first use
+@functools.cache
+def _padding_extents_jit():
+    import jax
+
+    return jax.jit(_padding_extents)
+
+
+def host_copies(leaves) -> list:
+    """The leaves on the host, whole, as numpy arrays (one ``jax.device_get`` for all)."""
+    import jax
+
+    return [np.asarray(x) for x in jax.device_get(list(leaves))]
 
 
 def _trimmed_on_device(leaves) -> list:
@@ -429,13 +441,11 @@ def _trimmed_on_device(leaves) -> list:
     time is held there besides the state) and the rest in one copy."""
     import jax
 
-    if not _PADDING_EXTENTS:
-        _PADDING_EXTENTS.append(jax.jit(_padding_extents))
     which = [i for i, x in enumerate(leaves)
              if isinstance(x, jax.Array) and x.ndim >= 1 and x.size > 0
              and x.dtype.kind in "iuf" and x.dtype.itemsize in (1, 2, 4, 8)
              and x.nbytes >= max(TRIM_MIN_BYTES, PACK_MIN_BYTES)]  # (smaller: stored whole)
-    extents = jax.device_get([_PADDING_EXTENTS[0](leaves[i]) for i in which])
+    extents = jax.device_get([_padding_extents_jit()(leaves[i]) for i in which])
 
     def kept(n, size):
         return min(size, max(1, -(-int(n) // TRIM_UNIT)) * TRIM_UNIT)
@@ -453,18 +463,16 @@ def _trimmed_on_device(leaves) -> list:
             part = np.asarray(jax.device_get(x[(Ellipsis, *(slice(0, n) for n in box))]))
             host[i] = Trimmed(part, tuple(x.shape), "eye" if eye else "zeros")
     rest = [i for i in range(len(leaves)) if i not in host]
-    host.update(zip(rest, (np.asarray(h) for h in jax.device_get([leaves[i] for i in rest]))))
+    host.update(zip(rest, host_copies(leaves[i] for i in rest)))
     return [host[i] for i in range(len(leaves))]
 
 
 def _layout_of(leaf) -> dict | None:
-    """:func:`leaf_layout` of a host leaf or a :class:`Trimmed` one (whose box is stored, at
-    worst as it is)."""
-    if not isinstance(leaf, Trimmed):
-        return leaf_layout(leaf)
-    layout = leaf_layout(leaf.box, leaf.pad, leaf.shape)
-    return layout or {"shape": list(leaf.shape), "pad": leaf.pad, "box": list(leaf.box.shape),
-                      "triangle": None}
+    """:func:`leaf_layout` of a host leaf or a :class:`Trimmed` one (never None for those: they
+    are large, of a packed kind and cut)."""
+    if isinstance(leaf, Trimmed):
+        return leaf_layout(leaf.box, leaf.pad, leaf.shape)
+    return leaf_layout(leaf)
 
 
 def _snapshot(state, iteration: int, success_at, extra: dict, config_dict) -> tuple:
@@ -474,10 +482,8 @@ def _snapshot(state, iteration: int, success_at, extra: dict, config_dict) -> tu
     import jax
 
     leaves = jax.tree_util.tree_flatten(state)[0]
-    if DEVICE_TRIM.get(jax.default_backend(), True):
-        leaves = _trimmed_on_device(leaves)
-    else:
-        leaves = [np.asarray(x) for x in jax.device_get(leaves)]
+    copy = _trimmed_on_device if DEVICE_TRIM.get(jax.default_backend(), True) else host_copies
+    leaves = copy(leaves)
     return leaves, {
         "format_version": FORMAT_VERSION,
         "iteration": int(iteration),

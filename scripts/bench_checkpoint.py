@@ -73,13 +73,6 @@ def write_format_2(path, leaves, meta):
     ck._write_checkpoint(path.parent, leaves, dict(meta, format_version=2))
 
 
-def host_copy(leaves):
-    """The device leaves' host copies, whole."""
-    import jax
-
-    return [np.asarray(x) for x in jax.device_get(leaves)]
-
-
 def trimmed_host_copy(leaves):
     """The device leaves' host copies, each large one trimmed of its padding on the device."""
     return ck._trimmed_on_device(leaves)
@@ -134,7 +127,7 @@ def main(argv=None):
         source_leaves = [jax.device_put(a) for a in leaves]
         jax.block_until_ready(source_leaves)
         machine += f", from {jax.devices()[0].device_kind}"
-        variants = [(n, w, host_copy) for n, w, _ in variants]
+        variants = [(n, w, ck.host_copies) for n, w, _ in variants]
         variants.append(("format 2, trimmed", write_format_2, trimmed_host_copy))
     print(f"{source}: {len(leaves)} leaves, {raw / 1e6:.1f} MB; {machine}")
     times = {name: {"write": [], "read": [], "copy": []} for name, _, _ in variants}
