@@ -65,6 +65,11 @@ class GrowthInfo(NamedTuple):
     added: jax.Array  # () int32 points added in this pass
     rejected_full: jax.Array  # () int32 novel points not added because the buffer was full
     candidates: jax.Array  # () int32 points that survived the batched pre-filter
+    #: ``(C, B)`` ``P0 = L0^-1 k_M`` of every sample offered (padding samples too) against the
+    #: dictionary at the start of the pass, zero in the rows past its count: their rows of the
+    #: whitened features ``P``, which the kept ``P P^T`` adds (:meth:`kdpp_jax.learner.Learner.
+    #: update_gram`), so the learner multiplies by the factor's inverse once for both
+    projection: jax.Array
 
 
 def empty_dictionary(capacity: int, state_dim: int, action_dim: int, dtype=jnp.float32):
@@ -399,4 +404,5 @@ def grow_dictionary(
         chol=d.chol.at[targets].set(rows, mode="drop"),
         count=count0 + added,
     )
-    return new, GrowthInfo(added, rejected_full, jnp.sum(valid & (novelty0 > tol)).astype(jnp.int32))
+    return new, GrowthInfo(added, rejected_full, jnp.sum(valid & (novelty0 > tol)).astype(jnp.int32),
+                           p0)

@@ -366,6 +366,15 @@ class Learner:
         """This device's block of the store, with its own count (every block holds count / k)."""
         return store._replace(count=store.count // self.devices)
 
+    def _local_columns(self, x):
+        """This device's columns of ``x (..., B)``, one column per sample of the iteration in
+        :meth:`_gather`'s order (every column without a mesh)."""
+        if self.mesh is None:
+            return x
+        share = x.shape[-1] // self.devices
+        return jax.lax.dynamic_slice_in_dim(x, jax.lax.axis_index(DATA_AXIS) * share, share,
+                                            axis=-1)
+
     def explore(self, d: Dictionary, alpha, params: KernelParams, eta, key) -> Transitions:
         """Lines 3-6: this device's soft-max rollouts of J steps, flattened to ``(I_local * J, ...)``
         in trajectory order (the order of Algorithm 1's loops)."""
@@ -421,28 +430,36 @@ class Learner:
                                     self.precision, self.solve)
 
     def update_gram(self, gram, d0: Dictionary, d1: Dictionary, store: SampleStore,
-                    local: Transitions, stored, params, inv=None):
+                    local: Transitions, stored, params, inv=None, projection=None):
         """``P P^T`` after this iteration (float64, :mod:`kdpp_jax.gram`): the new samples
         (``stored``: they went into the store) against the old dictionary, then the new points
         against every stored sample. Each device adds its own samples; the sums go over the
         mesh. ``inv``: :meth:`factor_inverse` of ``d1``, if formed (its leading square over
-        ``d0``'s points is the inverse of ``d0``'s factor)."""
-        ka = masked_action_gram(d0, self.action_codes, params, self.precision)
-        ok = jnp.broadcast_to(stored, local.action.shape)
-        knm = sample_kernel(d0, ka, local.obs, local.action, ok, params, self.precision)
-        if inv is None:
-            new = whitened_gram(d0.chol, knm, self.precision, self.solve)
-        else:  # d0's rows of P: knm is zero past d0's points, the new points' rows are masked
-            p = inverse_solve(inv, knm.T, self.precision)
-            p = jnp.where((jnp.arange(d0.capacity) < d0.count)[:, None], p, 0.0)
+        ``d0``'s points is the inverse of ``d0``'s factor). ``projection``: the growth's
+        ``P0`` of the iteration's samples in order (:class:`kdpp_jax.dictionary.GrowthInfo`,
+        every device's), which are the new samples' rows of P over ``d0``'s points: given, they
+        are not computed again (one ``(C, C) x (C, B)`` product or solve less; the same up to
+        rounding, tested)."""
+        if projection is not None:
+            p = jnp.where(stored, self._local_columns(projection), 0.0)
             new = jnp.matmul(p, p.T, precision=self.precision)
+        else:
+            ka = masked_action_gram(d0, self.action_codes, params, self.precision)
+            ok = jnp.broadcast_to(stored, local.action.shape)
+            knm = sample_kernel(d0, ka, local.obs, local.action, ok, params, self.precision)
+            if inv is None:
+                new = whitened_gram(d0.chol, knm, self.precision, self.solve)
+            else:  # d0's rows of P: knm is zero past d0's points, the new points' rows masked
+                p = inverse_solve(inv, knm.T, self.precision)
+                p = jnp.where((jnp.arange(d0.capacity) < d0.count)[:, None], p, 0.0)
+                new = jnp.matmul(p, p.T, precision=self.precision)
         gram = gram + self._sum(new)
         return extend_gram(gram, d1, d0.count, self._local_store(store), self.action_codes, params,
                            self.config.chunk_size, self.precision, block=self.gram_block,
                            sum_fn=self._sum, solve=self.solve, inv=inv)
 
     def regression(self, state: LearnerState, d: Dictionary, samples: SampleStore,
-                   local: Transitions, stored):
+                   local: Transitions, stored, projection=None):
         """Lines 16-20, ``sweeps`` times, for the grown dictionary ``d`` and the appended store.
 
         Float64 keeps ``P P^T`` in the state (:meth:`update_gram`), factors the system once and
@@ -460,7 +477,7 @@ class Learner:
         if self.incremental_gram:
             inv = self.factor_inverse(state.inv, state.dictionary, d)
             gram = self.update_gram(state.gram, state.dictionary, d, samples, local, stored, params,
-                                    inv)
+                                    inv, projection)
             factor, info = factor_system(gram, h.sigma, self.factor, self.precision, slots)
 
         def sweep(_, carry):
@@ -484,7 +501,7 @@ class Learner:
         return (*jax.lax.fori_loop(0, c.sweeps, sweep, init), inv)
 
     def regression_on_block(self, state: LearnerState, d: Dictionary, samples: SampleStore,
-                            local: Transitions, stored):
+                            local: Transitions, stored, projection=None):
         """:meth:`regression` on the smallest leading block of ``self.block_sizes`` dictionary
         slots that holds ``d``'s points (the old dictionary's too: it is a prefix), its alpha
         padded back to the capacity with zeros, its ``P P^T`` and the factor's inverse
@@ -497,12 +514,13 @@ class Learner:
 
         def run_at(k):
             if k == cap:
-                return self.regression(state, d, samples, local, stored)
+                return self.regression(state, d, samples, local, stored, projection)
             old = state._replace(dictionary=leading_slots(state.dictionary, k),
                                  alpha=state.alpha[:k], gram=state.gram[:k, :k],
                                  inv=None if state.inv is None else state.inv[:k, :k])
-            alpha, gram, *rest, inv = self.regression(old, leading_slots(d, k), samples, local,
-                                                      stored)
+            alpha, gram, *rest, inv = self.regression(
+                old, leading_slots(d, k), samples, local, stored,
+                None if projection is None else projection[:k])  # zero past the old points
             # written into the state's own arrays, whose slots past k are what the padding is
             # (zero in P P^T, the identity's rows in the inverse): in place where the state is
             # donated, as the training loop does, instead of a new C x C array each
@@ -593,8 +611,9 @@ class Learner:
         samples, dropped = self.store_samples(state.samples, local)
 
         # Lines 16-20, on the leading block of dictionary slots that holds its points.
+        # (the growth's P0 of the new samples is their rows of P: the kept P P^T reuses it)
         alpha, gram, targets_finite, solve_ok, target_sq, fit_residual, solve_jitter, inv = (
-            self.regression_on_block(state, d, samples, local, dropped == 0))
+            self.regression_on_block(state, d, samples, local, dropped == 0, growth.projection))
 
         prefs = self.preferences_fn(d, alpha, params)  # the action weights once, for both uses
         test, test_metrics, final = self.test_rollout(d, alpha, params, prefs)

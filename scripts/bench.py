@@ -405,11 +405,14 @@ def with_chunk_size(x, chunk: int):
                 config=dataclasses.replace(x["config"], chunk_size=chunk))
 
 
-def update_parts(learner, state, new, growth, grow_jit, params, sigma, d1, samples) -> dict:
+def update_parts(learner, state, new, growth, grow_jit, params, sigma, d1, samples,
+                 projection) -> dict:
     """``{part: (jitted function, arguments)}`` of :func:`bench_update`'s parts before the whole
     update, each on every dictionary slot: the growth (``growth(d, new, inv, inner=, group=)``,
-    ``grow_jit`` its jitted default form) in its forms, and from the grown dictionary ``d1`` and the appended store ``samples`` the
-    regression's pieces (the kept ``P P^T``'s in float64, the recomputed equations in float32)."""
+    ``grow_jit`` its jitted default form) in its forms, and from the grown dictionary ``d1``,
+    the appended store ``samples`` and the growth's ``projection`` (its ``P0``, which the kept
+    ``P P^T`` reuses) the regression's pieces (the kept ``P P^T``'s in float64, the recomputed
+    equations in float32)."""
     import jax
     import jax.numpy as jnp
 
@@ -439,15 +442,15 @@ def update_parts(learner, state, new, growth, grow_jit, params, sigma, d1, sampl
         inverse_jit = jax.jit(learner.factor_inverse)
         inv1 = inverse_jit(state.inv, state.dictionary, d1)
 
-        def gram_update(state, d1, samples, new, inv):
+        def gram_update(state, d1, samples, new, inv, projection):
             return learner.update_gram(state.gram, state.dictionary, d1, samples, new, True,
-                                       params, inv)
+                                       params, inv, projection)
 
         def targets(d1, alpha, samples, inv):
             u, finite, _ = learner.targets(d1, alpha, samples, params, h.gamma, h.eta)
             return factor_solve(d1.chol, u, learner.precision, learner.solve, inv=inv), finite
 
-        gram1 = jax.jit(gram_update)(state, d1, samples, new, inv1)
+        gram1 = jax.jit(gram_update)(state, d1, samples, new, inv1, projection)
         rhs1 = jax.jit(targets)(d1, state.alpha, samples, inv1)[0]
 
         def solve(gram, chol, rhs, inv):
@@ -466,7 +469,7 @@ def update_parts(learner, state, new, growth, grow_jit, params, sigma, d1, sampl
                 jax.jit(lambda d: lower_inverse_by_solve(d.chol, learner.precision,
                                                          learner.solve)), (d1,))
         parts["P P^T update (new samples, new points)"] = (
-            jax.jit(gram_update), (state, d1, samples, new, inv1))
+            jax.jit(gram_update), (state, d1, samples, new, inv1, projection))
         parts["targets + P y"] = (jax.jit(targets), (d1, state.alpha, samples, inv1))
         parts["factor + solve"] = (jax.jit(solve), (gram1, d1.chol, rhs1, inv1))
         # what the kept P P^T and its update replace: the normal equations from scratch
@@ -555,16 +558,17 @@ def bench_update(quick: bool) -> list[dict]:
         def update(state, new):  # as Learner.iteration does it, lines 7-20
             d, info = growth(state.dictionary, new, state.inv)
             samples, dropped = append_samples(state.samples, new)
-            out = learner.regression_on_block(state, d, samples, new, dropped == 0)
+            out = learner.regression_on_block(state, d, samples, new, dropped == 0,
+                                              info.projection)
             return out[0], out[1], d.count, info.added
 
         grow_jit = jax.jit(growth)
-        d1, _ = grow_jit(state.dictionary, new, state.inv)
+        d1, info1 = grow_jit(state.dictionary, new, state.inv)
         samples = append_samples(state.samples, new)[0]
         # the hand.toml-sized column times the learner's whole update (on the leading block)
         # alone
         parts = {} if capacity else update_parts(learner, state, new, growth, grow_jit, params,
-                                                 sigma, d1, samples)
+                                                 sigma, d1, samples, info1.projection)
         update_jit = jax.jit(update)
         parts["whole update"] = (update_jit, (state, new))
         for part, (f, args) in parts.items():

@@ -95,9 +95,15 @@ def main(argv=None):
     ap.add_argument("--inverse", action="store_true")
     ap.add_argument("--device", action="store_true",
                     help="write from the state on JAX's default device, trimmed there too")
+    ap.add_argument("--trim-max-fraction", type=float, default=ck.TRIM_MAX_FRACTION,
+                    help="with --device: cut a leaf only where the part kept is at most this "
+                         "fraction of it (kdpp_jax.checkpoint.TRIM_MAX_FRACTION)")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
+    if not 0.0 < args.trim_max_fraction <= 1.0:
+        ap.error("--trim-max-fraction must be in (0, 1]")
+    ck.TRIM_MAX_FRACTION = args.trim_max_fraction
     if (args.checkpoint is None) == (not args.synthetic):
         ap.error("give a checkpoint file or --synthetic (one of them)")
     if args.synthetic:
@@ -173,7 +179,8 @@ def main(argv=None):
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({"source": source, "machine": machine, "raw_bytes": raw,
-                                         "sizes": sizes, "times": times}, indent=2) + "\n")
+                                         "sizes": sizes, "times": times,
+                                         "trim_max_fraction": ck.TRIM_MAX_FRACTION}, indent=2) + "\n")
 
 
 if __name__ == "__main__":

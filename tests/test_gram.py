@@ -162,3 +162,44 @@ def test_gram_inverse_is_float64_only():
                         max_iterations=2, dictionary_capacity=16, chunk_size=8)
     with pytest.raises(ValueError, match="gram_inverse applies to float64 learners only"):
         make_learner(PlanarArm(3), cfg, dtype=jnp.float32, gram_inverse=True)
+
+
+@pytest.mark.parametrize("stored", [True, False])
+@pytest.mark.parametrize("gram_inverse", [False, True])
+def test_update_reuses_the_growth_projection(x64, gram_inverse, stored):
+    """The growth's ``P0`` of the new samples (``GrowthInfo.projection``) is their rows of P over
+    the old dictionary: the kept P P^T updated from it is the one computed from the samples'
+    kernel again (by the solve or, with ``gram_inverse``, the inverse), and, where the samples
+    were not stored, adds nothing either way."""
+    from kdpp_jax.dictionary import grow_dictionary
+    from kdpp_jax.rollout import exploration_temperature
+
+    learner, state, _ = _learner_after_iterations(GRAM_BLOCK, iterations=2)
+    if gram_inverse:  # the same state with the factor's inverse, as gram_inverse keeps it
+        learner = type(learner)(learner.env, learner.config, dtype=jnp.float64,
+                                gram_inverse=True)
+        state = state._replace(inv=lower_inverse(state.dictionary.chol))
+    h, params = state.hyper, state.hyper.kernel
+
+    def update(state, key, reuse):
+        d0 = state.dictionary
+        eta = exploration_temperature(h.eta_explore, state.iteration, learner.config.explore_schedule)
+        local = learner.explore(d0, state.alpha, params, eta, key)
+        d1, growth = grow_dictionary(d0, local.obs, learner.action_codes[local.action],
+                                     jnp.ones(local.action.shape, bool), params, h.tol,
+                                     h.jitter, inv=state.inv)
+        samples, _ = learner.store_samples(state.samples, local)
+        inv = learner.factor_inverse(state.inv, d0, d1)
+        gram = learner.update_gram(state.gram, d0, d1, samples, local, stored, params, inv,
+                                   growth.projection if reuse else None)
+        return gram, growth.added
+
+    f = jax.jit(update, static_argnums=2)
+    key = jax.random.PRNGKey(7)
+    (reused, added), (again, _) = f(state, key, True), f(state, key, False)
+    assert int(added) > 0
+    scale = float(jnp.abs(again).max())
+    np.testing.assert_allclose(reused, again, rtol=0, atol=1e-12 * scale)
+    if not stored:  # the old points' block is the old G: no new sample was added
+        m = int(state.dictionary.count)
+        np.testing.assert_array_equal(reused[:m, :m], state.gram[:m, :m])
