@@ -1,7 +1,8 @@
 """Time the hand-size float64 update (gram_inverse) for variants CHUNK:GRAM_BLOCK[:reuse] side by
 side (host / queued, rounds alternated), then with --profile trace three calls of each variant by
 kernel and source line (busy time, kernel count). ``:reuse`` passes the growth's projection
-(``GrowthInfo.projection``) to the kept P P^T, as ``Learner.iteration`` does. From the repository
+(``GrowthInfo.projection``) to the kept P P^T, as ``Learner.iteration`` does; ``:cN`` builds the
+inputs at a dictionary capacity of N slots (bench.py's default 4096). From the repository
 root:
 
     python docs/runs/gpu-2026-12-24c-growth-projection/scripts/prof_ab.py [--quick] \
@@ -38,7 +39,9 @@ def setup(variant):
     chunk, gblock, *flags = variant.split(":")
     fixed, reuse = "fixed" in flags, "reuse" in flags
     chunk, gblock = int(chunk), int(gblock)
-    base = x if chunk == x["chunk"] else bench.with_chunk_size(x, chunk)
+    caps = [int(f[1:]) for f in flags if f.startswith("c") and f[1:].isdigit()]
+    src = x if not caps else bench.build_update_inputs(jnp.float64, quick, caps[0])
+    base = src if chunk == src["chunk"] else bench.with_chunk_size(src, chunk)
     y = dict(base, **bench.update_learner(base, jnp.float64, "highest", "xla", gblock, True))
     learner, new = y["learner"], y["new"]
     if fixed:  # every step gram_block wide (before the last step's widths)
@@ -71,7 +74,9 @@ for rnd in range(rounds):
         t, _ = bench.timeit(f, state, new, repeats=10, budget_s=20.0)
         tq = bench.timeit_queued(f, state, new, latency_s=t, budget_s=5.0)
         a0 = np.asarray(built[variants[0]][3][0])
-        err = float(np.linalg.norm(np.asarray(r[0]) - a0) / np.linalg.norm(a0))
+        ar = np.asarray(r[0])
+        err = (float(np.linalg.norm(ar - a0) / np.linalg.norm(a0)) if ar.shape == a0.shape
+               else float("nan"))  # another capacity: another dictionary
         result["rows"].append(dict(variant=v, round=rnd, seconds=t, seconds_queued=tq,
                                    count=int(r[2]), added=int(r[3]), alpha_vs_first=err))
         print(f"round {rnd} chunk:gram_block {v}: {t*1e3:.2f} ms host, {tq*1e3:.2f} queued, "
