@@ -582,6 +582,11 @@ def bench_update(quick: bool) -> list[dict]:
             print(f"  update {name:16s} {part:40s} {t * 1e3:9.2f} ms  queued {tq * 1e3:9.2f} ms",
                   file=sys.stderr, flush=True)
         new_alpha, gram, count, added = update_jit(state, new)
+        for r in rows[len(rows) - len(parts):]:  # the problem each column solved: a capacity
+            # that fills during the growth stops it (4096 slots: 346 of 500 candidates join)
+            r.update(points_after_growth=int(count), points_added=int(added))
+        print(f"  update {name:16s} {int(added)} points added, {int(count)} after the growth",
+              file=sys.stderr, flush=True)
         results[name] = dict(alpha=np.asarray(new_alpha, np.float64), count=int(count),
                              added=int(added), gram=np.asarray(gram, np.float64),
                              d1=jax.device_get(d1), samples=jax.device_get(samples))
