@@ -702,3 +702,26 @@ def test_seed_sub_runs_stopped_in_the_second_seed_resume_to_the_whole_run(tmp_pa
     # seed 0 ran in the stopped process, seed 1 in both
     assert [p["seed"] for p in pieces(out)] == [0, 1, 1]
     assert [p["seed"] for p in pieces(ref)] == [0, 1]
+
+
+def test_device_cut_keeps_at_most_the_max_fraction(monkeypatch, x64):
+    """A leaf is cut on the device only where the part kept is at most ``TRIM_MAX_FRACTION`` of
+    it: a 64 x 64 leaf holding a 50 x 50 block (0.61 of it) is cut under the limit of 0.9 and
+    copied whole under 0.5."""
+    from kdpp_jax import checkpoint as ckm
+
+    leaf = np.zeros((64, 64))
+    leaf[:50, :50] = np.random.default_rng(3).standard_normal((50, 50))
+    state = {"leaf": jax.numpy.asarray(leaf)}
+    monkeypatch.setattr(ckm, "PACK_MIN_BYTES", 1)
+    monkeypatch.setattr(ckm, "TRIM_MIN_BYTES", 1)
+    monkeypatch.setattr(ckm, "TRIM_UNIT", 1)
+    monkeypatch.setitem(ckm.DEVICE_TRIM, jax.default_backend(), True)
+    kinds = {}
+    for limit in (0.9, 0.5):
+        monkeypatch.setattr(ckm, "TRIM_MAX_FRACTION", limit)
+        (host,), _ = ckm._snapshot(state, 1, [None], {}, {})
+        kinds[limit] = host.box.shape if isinstance(host, ckm.Trimmed) else None
+        whole = host.box if isinstance(host, ckm.Trimmed) else np.asarray(host)
+        np.testing.assert_array_equal(whole, leaf[:50, :50] if kinds[limit] else leaf)
+    assert kinds == {0.9: (50, 50), 0.5: None}
