@@ -389,7 +389,7 @@ TRIM_UNIT = 256
 #: would save little). The cut leaves are copied one at a time, so the cut holds at most one
 #: leaf's kept part beside the state on the device. 0.9, measured: ten arm4 seeds' synthetic
 #: state at 1500 of 2048 points (every square leaf 0.56 of its size after the cut) copied in
-#: 0.41 s (H100) and 0.44 s (H200) cut at 0.9 against 0.61 and 0.68-0.71 s whole, where 0.5
+#: 0.41 s (H100) and 0.44 s (H200) cut at 0.9 against 0.60-0.63 and 0.68-0.81 s whole, where 0.5
 #: copied every leaf whole (`bench_checkpoint.py --device --trim-max-fraction`, docs/performance.md)
 TRIM_MAX_FRACTION = 0.9
 
