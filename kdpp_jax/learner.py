@@ -441,6 +441,10 @@ class Learner:
         are not computed again (one ``(C, C) x (C, B)`` product or solve less; the same up to
         rounding, tested)."""
         if projection is not None:
+            want = (d0.capacity, local.action.shape[0] * self.devices)
+            if tuple(projection.shape) != want:
+                raise ValueError(f"projection must be (dictionary slots, samples of the iteration) "
+                                 f"= {want}, got {tuple(projection.shape)}")
             p = jnp.where(stored, self._local_columns(projection), 0.0)
             new = jnp.matmul(p, p.T, precision=self.precision)
         else:

@@ -203,3 +203,9 @@ def test_update_reuses_the_growth_projection(x64, gram_inverse, stored):
     if not stored:  # the old points' block is the old G: no new sample was added
         m = int(state.dictionary.count)
         np.testing.assert_array_equal(reused[:m, :m], state.gram[:m, :m])
+    if gram_inverse and stored:  # a projection of another shape is refused, clearly
+        with pytest.raises(ValueError, match="projection must be"):
+            learner.update_gram(state.gram, state.dictionary, state.dictionary, state.samples,
+                                learner.explore(state.dictionary, state.alpha, params, 0.1, key),
+                                True, params, state.inv,
+                                jnp.zeros((state.dictionary.capacity, 3)))
