@@ -164,13 +164,12 @@ def test_gram_inverse_is_float64_only():
         make_learner(PlanarArm(3), cfg, dtype=jnp.float32, gram_inverse=True)
 
 
-@pytest.mark.parametrize("stored", [True, False])
 @pytest.mark.parametrize("gram_inverse", [False, True])
-def test_update_reuses_the_growth_projection(x64, gram_inverse, stored):
+def test_update_reuses_the_growth_projection(x64, gram_inverse):
     """The growth's ``P0`` of the new samples (``GrowthInfo.projection``) is their rows of P over
     the old dictionary: the kept P P^T updated from it is the one computed from the samples'
     kernel again (by the solve or, with ``gram_inverse``, the inverse), and, where the samples
-    were not stored, adds nothing either way."""
+    were not stored, adds nothing either way; a projection of another shape is refused."""
     from kdpp_jax.dictionary import grow_dictionary
     from kdpp_jax.rollout import exploration_temperature
 
@@ -181,7 +180,7 @@ def test_update_reuses_the_growth_projection(x64, gram_inverse, stored):
         state = state._replace(inv=lower_inverse(state.dictionary.chol))
     h, params = state.hyper, state.hyper.kernel
 
-    def update(state, key, reuse):
+    def update(state, key, stored, reuse):
         d0 = state.dictionary
         eta = exploration_temperature(h.eta_explore, state.iteration, learner.config.explore_schedule)
         local = learner.explore(d0, state.alpha, params, eta, key)
@@ -194,18 +193,18 @@ def test_update_reuses_the_growth_projection(x64, gram_inverse, stored):
                                    growth.projection if reuse else None)
         return gram, growth.added
 
-    f = jax.jit(update, static_argnums=2)
+    f = jax.jit(update, static_argnums=3)
     key = jax.random.PRNGKey(7)
-    (reused, added), (again, _) = f(state, key, True), f(state, key, False)
-    assert int(added) > 0
-    scale = float(jnp.abs(again).max())
-    np.testing.assert_allclose(reused, again, rtol=0, atol=1e-12 * scale)
-    if not stored:  # the old points' block is the old G: no new sample was added
-        m = int(state.dictionary.count)
-        np.testing.assert_array_equal(reused[:m, :m], state.gram[:m, :m])
-    if gram_inverse and stored:  # a projection of another shape is refused, clearly
-        with pytest.raises(ValueError, match="projection must be"):
-            learner.update_gram(state.gram, state.dictionary, state.dictionary, state.samples,
-                                learner.explore(state.dictionary, state.alpha, params, 0.1, key),
-                                True, params, state.inv,
-                                jnp.zeros((state.dictionary.capacity, 3)))
+    m = int(state.dictionary.count)
+    for stored in (True, False):
+        (reused, added), (again, _) = (f(state, key, jnp.array(stored), reuse)
+                                       for reuse in (True, False))
+        assert int(added) > 0
+        scale = float(jnp.abs(again).max())
+        np.testing.assert_allclose(reused, again, rtol=0, atol=1e-12 * scale)
+        if not stored:  # the old points' block is the old G: no new sample was added
+            np.testing.assert_array_equal(reused[:m, :m], state.gram[:m, :m])
+    local = learner.explore(state.dictionary, state.alpha, params, 0.1, key)
+    with pytest.raises(ValueError, match="projection must be"):
+        learner.update_gram(state.gram, state.dictionary, state.dictionary, state.samples, local,
+                            True, params, state.inv, jnp.zeros((state.dictionary.capacity, 3)))
