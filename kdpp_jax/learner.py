@@ -50,7 +50,7 @@ from kdpp_jax.regression import (
     factor_system,
     normal_equations,
     relative_fit_residual,
-    whitened_gram,
+    whiten,
     zero_normal_equations,
 )
 from kdpp_jax.rollout import (
@@ -446,18 +446,16 @@ class Learner:
                 raise ValueError(f"projection must be (dictionary slots, samples of the iteration) "
                                  f"= {want}, got {tuple(projection.shape)}")
             p = jnp.where(stored, self._local_columns(projection), 0.0)
-            new = jnp.matmul(p, p.T, precision=self.precision)
         else:
             ka = masked_action_gram(d0, self.action_codes, params, self.precision)
             ok = jnp.broadcast_to(stored, local.action.shape)
             knm = sample_kernel(d0, ka, local.obs, local.action, ok, params, self.precision)
             if inv is None:
-                new = whitened_gram(d0.chol, knm, self.precision, self.solve)
+                p = whiten(d0.chol, knm, self.precision, self.solve)
             else:  # d0's rows of P: knm is zero past d0's points, the new points' rows masked
                 p = inverse_solve(inv, knm.T, self.precision)
                 p = jnp.where((jnp.arange(d0.capacity) < d0.count)[:, None], p, 0.0)
-                new = jnp.matmul(p, p.T, precision=self.precision)
-        gram = gram + self._sum(new)
+        gram = gram + self._sum(jnp.matmul(p, p.T, precision=self.precision))
         return extend_gram(gram, d1, d0.count, self._local_store(store), self.action_codes, params,
                            self.config.chunk_size, self.precision, block=self.gram_block,
                            sum_fn=self._sum, solve=self.solve, inv=inv)
