@@ -43,6 +43,19 @@ from kdpp_jax.samples import SampleStore, filled_chunks, store_chunk
 GRAM_BLOCK = 128
 
 
+def cross_and_own_gram(k, z, precision=HIGHEST):
+    """``(k Z^T, Z Z^T)`` of one chunk, as two products. XLA's GPU dot merger would otherwise
+    join them, as they share ``Z^T``, into one product of ``[k; Z]``, which first copies ``k``
+    (C x n) into the concatenation: 0.10-0.13 ms of a hand-size update and 1.08 ms of an
+    iteration of ten arm4 seeds (H100 and H200 profiles). An optimisation barrier on the second
+    product's ``Z`` is the same value under another name, so the two products share no operand
+    and stay apart; the barrier itself runs nothing. Ten arm4 seeds took 25.7 against 28.0 ms an
+    iteration with it (docs/performance.md, "The dot merger's copy")."""
+    zb = jax.lax.optimization_barrier(z)
+    return (jnp.matmul(k, z.T, precision=precision),
+            jnp.matmul(zb, zb.T, precision=precision))
+
+
 def masked_action_gram(d: Dictionary, action_codes, params: KernelParams, precision=HIGHEST):
     """``k_a(a, a~_m)`` for every action code against the dictionary, zero on padding, ``(A, C)``."""
     return jnp.where(d.mask[None, :], action_gram(action_codes, d.actions, params, precision), 0.0)
@@ -114,8 +127,8 @@ def gram_extension_terms(d: Dictionary, start, store: SampleStore, action_codes,
         x = k_new - jnp.matmul(vt, k_old, precision=precision)  # (block, n) = X
         # Z Z^T from Z itself (not D^-1 X X^T D^-T): a Gram of one computed factor stays PSD
         z = solve_triangular(dd, x, lower=True)  # (block, n) = Z
-        return (y + jnp.matmul(k_old, z.T, precision=precision),
-                zz + jnp.matmul(z, z.T, precision=precision))
+        kz, own = cross_and_own_gram(k_old, z, precision)
+        return y + kz, zz + own
 
     dtype = d.chol.dtype
     init = (jnp.zeros((d.capacity, block), dtype), jnp.zeros((block, block), dtype))
@@ -142,8 +155,8 @@ def gram_extension_terms_by_inverse(d: Dictionary, start, store: SampleStore, ac
         obs, act, _, _, ok = store_chunk(store, i, chunk_size)
         kmn = sample_kernel_columns(d, ka, obs, act, ok, params, precision)  # (C, n)
         z = jnp.matmul(rows, kmn, precision=precision)  # (block, n) = Z
-        return (y + jnp.matmul(kmn, z.T, precision=precision),
-                zz + jnp.matmul(z, z.T, precision=precision))
+        kz, own = cross_and_own_gram(kmn, z, precision)
+        return y + kz, zz + own
 
     dtype = d.chol.dtype
     init = (jnp.zeros((d.capacity, block), dtype), jnp.zeros((block, block), dtype))

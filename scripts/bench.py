@@ -138,6 +138,35 @@ def timeit_queued(f, *args, latency_s: float, budget_s: float = 10.0, most: int 
     return (time.perf_counter() - t0) / calls
 
 
+def fresh_copy(tree):
+    """A device copy of every array of ``tree``: the argument of one call that donates it."""
+    import jax
+
+    return jax.tree_util.tree_map(lambda v: v.copy() if isinstance(v, jax.Array) else v, tree)
+
+
+def timeit_donated(f, state, *rest, repeats: int = 8, queued: int = 12):
+    """(median seconds from the host, seconds per call queued) of ``f(state, *rest)`` where ``f``
+    donates ``state``, as the training loop's step does: every call gets its own fresh copy,
+    made before its clock starts (the queued calls' copies all made first)."""
+    import jax
+
+    jax.block_until_ready(f(jax.block_until_ready(fresh_copy(state)), *rest))
+    host = []
+    for _ in range(repeats):
+        s = jax.block_until_ready(fresh_copy(state))
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(s, *rest))
+        host.append(time.perf_counter() - t0)
+    copies = jax.block_until_ready([fresh_copy(state) for _ in range(queued)])
+    t0 = time.perf_counter()
+    out = None
+    for s in copies:
+        out = f(s, *rest)
+    jax.block_until_ready(out)
+    return float(np.median(host)), (time.perf_counter() - t0) / queued
+
+
 def rel_err(x, ref) -> float:
     x, ref = np.asarray(x, np.float64), np.asarray(ref, np.float64)
     return float(np.linalg.norm(x - ref) / max(np.linalg.norm(ref), 1e-300))
@@ -562,6 +591,16 @@ def bench_update(quick: bool) -> list[dict]:
                                               info.projection)
             return out[0], out[1], d.count, info.added
 
+        def update_state(state, new):  # the same, returning the new state, which the caller
+            # donates as kdpp-train does: XLA then writes the grown factor, P P^T and the
+            # inverse into the old ones' buffers instead of copying them first
+            d, info = growth(state.dictionary, new, state.inv)
+            samples, dropped = append_samples(state.samples, new)
+            alpha, gram, *_, inv = learner.regression_on_block(state, d, samples, new,
+                                                               dropped == 0, info.projection)
+            return state._replace(dictionary=d, samples=samples, alpha=alpha, gram=gram,
+                                  inv=inv)
+
         grow_jit = jax.jit(growth)
         d1, info1 = grow_jit(state.dictionary, new, state.inv)
         samples = append_samples(state.samples, new)[0]
@@ -581,8 +620,16 @@ def bench_update(quick: bool) -> list[dict]:
                              seconds_queued=tq, first_call_s=first, **x["sizes"]))
             print(f"  update {name:16s} {part:40s} {t * 1e3:9.2f} ms  queued {tq * 1e3:9.2f} ms",
                   file=sys.stderr, flush=True)
+        part = "whole update, state donated"
+        t, tq = timeit_donated(jax.jit(update_state, donate_argnums=0), state, new)
+        rows.append(dict(bench="update", dtype=jnp.dtype(dtype).name, precision=prec, solve=tri,
+                         gram_block=learner.gram_block, gram_inverse=learner.gram_inverse,
+                         chunk_size=learner.config.chunk_size, part=part, seconds=t,
+                         seconds_queued=tq, donated=True, **x["sizes"]))
+        print(f"  update {name:16s} {part:40s} {t * 1e3:9.2f} ms  queued {tq * 1e3:9.2f} ms",
+              file=sys.stderr, flush=True)
         new_alpha, gram, count, added = update_jit(state, new)
-        for r in rows[len(rows) - len(parts):]:  # the problem each column solved: a capacity
+        for r in rows[len(rows) - len(parts) - 1:]:  # the problem each column solved: a capacity
             # that fills during the growth stops it (4096 slots: 346 of 500 candidates join)
             r.update(points_after_growth=int(count), points_added=int(added))
         print(f"  update {name:16s} {int(added)} points added, {int(count)} after the growth",
@@ -1388,6 +1435,10 @@ def print_tables(device, ceilings, rows):
         t = {column(r): r.get("seconds_queued", math.nan) for r in upd
              if r["part"] == "whole update"}
         print("| whole update, calls queued | " + " | ".join(
+            f"{t.get(c, math.nan) * 1e3:.2f}" for c in cols) + " |")
+        t = {column(r): r.get("seconds_queued", math.nan) for r in upd
+             if r["part"] == "whole update, state donated"}
+        print("| whole update, state donated, calls queued | " + " | ".join(
             f"{t.get(c, math.nan) * 1e3:.2f}" for c in cols) + " |")
     for r in rows:
         if r["bench"] == "update_errors":

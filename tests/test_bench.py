@@ -376,6 +376,29 @@ def test_update_inputs_with_a_wider_chunk_hold_the_same_samples(x64):
     np.testing.assert_allclose(g1, g0, rtol=0, atol=1e-12 * float(jnp.abs(g0).max()))
 
 
+def test_donated_timing_gives_each_call_its_own_copy():
+    """``timeit_donated`` times a function that donates its state, as the training step does:
+    every call takes a fresh device copy, so the caller's state survives and each call starts
+    from it (a call handed the state itself would delete it, and the next call would fail)."""
+    import jax
+    import jax.numpy as jnp
+
+    import bench
+
+    seen = []
+
+    def step(state, x):
+        return jax.tree_util.tree_map(lambda v: v + x, state)
+
+    f = jax.jit(step, donate_argnums=0)
+    state = {"a": jnp.arange(4.0), "b": jnp.ones((2, 2))}
+    t, tq = bench.timeit_donated(lambda s, x: seen.append(s) or f(s, x), state, 1.0, repeats=2,
+                                 queued=3)
+    assert t > 0 and tq > 0
+    assert len(seen) == 1 + 2 + 3 and all(s is not state for s in seen)
+    assert not any(v.is_deleted() for v in jax.tree_util.tree_leaves(state))
+    np.testing.assert_array_equal(state["a"], np.arange(4.0))
+
 @pytest.mark.parametrize("n", [1, 7, 16, 100])
 def test_arm_kinematics_forms_equal_the_float64_end_effector(n, rng):
     """Every form of bench_arm_kinematics is the planar forward kinematics (float64 reference),
