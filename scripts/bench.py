@@ -82,13 +82,6 @@ def part_rows() -> list[dict]:
     return rows
 
 
-class Stopped(BaseException):
-    """SIGTERM (what ``timeout`` sends at a time limit) or SIGINT during the benchmarks; a
-    ``BaseException``, so that an ``except Exception`` on the way (the library's checks of whether
-    a kernel compiles) lets it through. Python runs the handler between bytecodes, so a signal
-    during a long XLA call takes effect when the call returns (``timeout -k`` kills after that)."""
-
-
 @functools.lru_cache(maxsize=None)
 def bench_precisions() -> tuple[str, ...]:
     """:data:`PRECISIONS`, and on a GPU the float32 dot algorithms that compile there
@@ -1542,19 +1535,27 @@ def main(argv=None) -> int:
         os.replace(tmp, out)
         return rows
 
-    def on_signal(signum, frame):
-        raise Stopped(signal.Signals(signum).name)
+    stops = (signal.SIGTERM, signal.SIGINT)
 
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    def on_signal(signum, frame):
+        # SIGTERM (what ``timeout`` sends at a time limit) or Ctrl-C: the rows are written and the
+        # process ends here. Python runs the handler between bytecodes, so a signal during a long
+        # XLA call takes effect when the call returns (``timeout -k`` kills after that). The
+        # handler does not raise: an exception from it can land where Python ignores exceptions
+        # (once in the suite, jax's garbage-collection callback), and the run then went on.
+        for s in stops:  # a second signal must not interrupt the writing
+            signal.signal(s, signal.SIG_IGN)
+        name = signal.Signals(signum).name
+        rows = write(partial=True)
+        print(f"\nstopped by {name} in the middle of the run: wrote the {len(rows)} rows "
+              f"measured by then to {out} (\"partial\": true)", file=sys.stderr)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(128 + signal.SIGTERM if name == "SIGTERM" else 130)
+
+    previous = {s: signal.signal(s, on_signal) for s in stops}
     try:
         run_parts(args, parts, ceilings)
-    except Stopped as e:
-        for s in previous:  # a second signal must not interrupt the writing
-            signal.signal(s, signal.SIG_IGN)
-        rows = write(partial=True)
-        print(f"\nstopped by {e} in the middle of the run: wrote the {len(rows)} rows measured "
-              f"by then to {out} (\"partial\": true)", file=sys.stderr)
-        return 128 + signal.SIGTERM if str(e) == "SIGTERM" else 130
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
