@@ -128,7 +128,8 @@ def assert_same_up_to_rounding(learner, a, b):
     np.testing.assert_allclose(psi_a, psi_b, rtol=0, atol=1e-6 * float(jnp.abs(psi_a).max()))
 
 
-@pytest.mark.parametrize("gram_block", [8, GRAM_BLOCK])
+# the default block width under -m slow only (the 8-row steps take the same paths, more of them)
+@pytest.mark.parametrize("gram_block", [8, pytest.param(GRAM_BLOCK, marks=pytest.mark.slow)])
 def test_gram_inverse_changes_rounding_only(x64, gram_block, monkeypatch):
     """``run.gram_inverse``: the update's solves as products with the grown factor's inverse give
     the recomputed P P^T, and the same dictionary, G and preferences as the solves (several
