@@ -577,22 +577,20 @@ def bench_update(quick: bool) -> list[dict]:
                                    inner=inner, solve=learner.solve, inv=inv, group=group,
                                    block_sizes=learner.block_sizes)
 
-        def update(state, new):  # as Learner.iteration does it, lines 7-20
-            d, info = growth(state.dictionary, new, state.inv)
-            samples, dropped = append_samples(state.samples, new)
-            out = learner.regression_on_block(state, d, samples, new, dropped == 0,
-                                              info.projection)
-            return out[0], out[1], d.count, info.added
-
-        def update_state(state, new):  # the same, returning the new state, which the caller
-            # donates as kdpp-train does: XLA then writes the grown factor, P P^T and the
-            # inverse into the old ones' buffers instead of copying them first
+        def update_state(state, new):  # as Learner.iteration does it, lines 7-20: the new
+            # state (which the donated row's caller donates, as kdpp-train does: XLA then writes
+            # the grown factor, P P^T and the inverse into the old ones' buffers instead of
+            # copying them first) and the points added
             d, info = growth(state.dictionary, new, state.inv)
             samples, dropped = append_samples(state.samples, new)
             alpha, gram, *_, inv = learner.regression_on_block(state, d, samples, new,
                                                                dropped == 0, info.projection)
             return state._replace(dictionary=d, samples=samples, alpha=alpha, gram=gram,
-                                  inv=inv)
+                                  inv=inv), info.added
+
+        def update(state, new):
+            s, added = update_state(state, new)
+            return s.alpha, s.gram, s.dictionary.count, added
 
         grow_jit = jax.jit(growth)
         d1, info1 = grow_jit(state.dictionary, new, state.inv)
@@ -603,24 +601,22 @@ def bench_update(quick: bool) -> list[dict]:
                                                  sigma, d1, samples, info1.projection)
         update_jit = jax.jit(update)
         parts["whole update"] = (update_jit, (state, new))
-        for part, (f, args) in parts.items():
-            t, first = timeit(f, *args, repeats=10, budget_s=20.0)
-            tq = timeit_queued(f, *args, latency_s=t, budget_s=5.0)
+
+        def record(part, t, tq, **extra):
             rows.append(dict(bench="update", dtype=jnp.dtype(dtype).name, precision=prec,
                              solve=tri, gram_block=learner.gram_block,
                              gram_inverse=learner.gram_inverse,
                              chunk_size=learner.config.chunk_size, part=part, seconds=t,
-                             seconds_queued=tq, first_call_s=first, **x["sizes"]))
+                             seconds_queued=tq, **extra, **x["sizes"]))
             print(f"  update {name:16s} {part:40s} {t * 1e3:9.2f} ms  queued {tq * 1e3:9.2f} ms",
                   file=sys.stderr, flush=True)
-        part = "whole update, state donated"
-        t, tq = timeit_donated(jax.jit(update_state, donate_argnums=0), state, new)
-        rows.append(dict(bench="update", dtype=jnp.dtype(dtype).name, precision=prec, solve=tri,
-                         gram_block=learner.gram_block, gram_inverse=learner.gram_inverse,
-                         chunk_size=learner.config.chunk_size, part=part, seconds=t,
-                         seconds_queued=tq, donated=True, **x["sizes"]))
-        print(f"  update {name:16s} {part:40s} {t * 1e3:9.2f} ms  queued {tq * 1e3:9.2f} ms",
-              file=sys.stderr, flush=True)
+
+        for part, (f, args) in parts.items():
+            t, first = timeit(f, *args, repeats=10, budget_s=20.0)
+            record(part, t, timeit_queued(f, *args, latency_s=t, budget_s=5.0),
+                   first_call_s=first)
+        record("whole update, state donated",
+               *timeit_donated(jax.jit(update_state, donate_argnums=0), state, new), donated=True)
         new_alpha, gram, count, added = update_jit(state, new)
         for r in rows[len(rows) - len(parts) - 1:]:  # the problem each column solved: a capacity
             # that fills during the growth stops it (4096 slots: 346 of 500 candidates join)

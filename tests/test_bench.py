@@ -399,6 +399,7 @@ def test_donated_timing_gives_each_call_its_own_copy():
     assert not any(v.is_deleted() for v in jax.tree_util.tree_leaves(state))
     np.testing.assert_array_equal(state["a"], np.arange(4.0))
 
+
 @pytest.mark.parametrize("n", [1, 7, 16, 100])
 def test_arm_kinematics_forms_equal_the_float64_end_effector(n, rng):
     """Every form of bench_arm_kinematics is the planar forward kinematics (float64 reference),

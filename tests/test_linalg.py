@@ -389,10 +389,12 @@ def small_arm_learner(**forms):
     return make_learner(PlanarArm(3), cfg, dtype=jnp.float64, num_block_sizes=1, **forms)
 
 
-# slow (run with -m slow): a non-default form end to end; each of its pieces is checked
-# against numpy in the default suite. Out of the default suite to keep it under 10 minutes
-# on 2 cores.
-@pytest.mark.slow
+#: a non-default form end to end, run with -m slow: each of its pieces is checked against numpy
+#: in the default suite, which leaves these out to stay under 10 minutes on 2 cores
+SLOW_END_TO_END = pytest.mark.slow
+
+
+@SLOW_END_TO_END
 def test_learner_with_blocked_solves_learns_the_same(x64, monkeypatch):
     """Three iterations of a small arm with every wide solve and the system's Cholesky factor
     blocked (8 rows per block, so the factor of capacity 96 takes 12; the factor left-looking),
@@ -479,10 +481,7 @@ def test_batch_forms_split_a_batch_from_one_system(x64, rng, monkeypatch):
                                rtol=0, atol=1e-12)
 
 
-# slow (run with -m slow): a non-default form end to end; each of its pieces is checked
-# against numpy in the default suite. Out of the default suite to keep it under 10 minutes
-# on 2 cores.
-@pytest.mark.slow
+@SLOW_END_TO_END
 def test_seeds_vmapped_take_the_batch_forms(x64, monkeypatch):
     """Two seeds of the learner vmapped with BATCH_FORMS' blocked Cholesky and inverse products
     in parts (a learner with gram_inverse) learn what they learn without, and only the vmapped
