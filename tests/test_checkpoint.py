@@ -489,7 +489,15 @@ def reference(tmp_path_factory):
         proc.kill()
 
 
-@pytest.mark.parametrize("background", [False, True], ids=["foreground", "background"])
+#: checkpoints written in the foreground, and in the background with -m slow (a subprocess run
+#: each, about 25 s on 2 cores): the default suite keeps the background writer's own tests
+#: (``test_a_background_run_writes_what_a_foreground_one_does``, ``test_the_background_writer_*``)
+FOREGROUND_THEN_BACKGROUND = pytest.mark.parametrize(
+    "background", [False, pytest.param(True, marks=pytest.mark.slow)],
+    ids=["foreground", "background"])
+
+
+@FOREGROUND_THEN_BACKGROUND
 def test_killed_run_resumes_identically(tmp_path, reference, background):
     cfg = write(tmp_path, TINY6)
     out = tmp_path / "run"
@@ -517,7 +525,7 @@ def test_killed_run_resumes_identically(tmp_path, reference, background):
     assert s["peak_memory_bytes"] == max(first["peak_bytes"], second["peak_bytes"])
 
 
-@pytest.mark.parametrize("background", [False, True], ids=["foreground", "background"])
+@FOREGROUND_THEN_BACKGROUND
 def test_sigint_saves_and_resumes(tmp_path, reference, background):
     cfg, out, rc, text = signal_after_first_checkpoint(tmp_path, signal.SIGINT, "sigint.log",
                                                        background)

@@ -103,7 +103,8 @@ def test_capacity_does_not_change_learning(x64):
         np.testing.assert_allclose(a["test_return"], b["test_return"], rtol=1e-9)
 
 
-@pytest.mark.parametrize("dtype", ["float64", "float32"])
+# float32 with -m slow (about 20 s on 2 cores): the same code paths, float64 checks them exactly
+@pytest.mark.parametrize("dtype", ["float64", pytest.param("float32", marks=pytest.mark.slow)])
 def test_regression_on_the_leading_block_equals_the_whole_capacity(dtype):
     """The regression on the smallest leading block of dictionary slots holding the points gives
     the whole capacity's result (the slots past the count are padding), while the count passes
