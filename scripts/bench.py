@@ -1421,14 +1421,10 @@ def print_tables(device, ceilings, rows):
             print(f"| {part} | " + " | ".join(f"{t.get(c, math.nan) * 1e3:.2f}" for c in cols)
                   + " |")
         # the device's time per update with calls queued (no dispatch and wait between them)
-        t = {column(r): r.get("seconds_queued", math.nan) for r in upd
-             if r["part"] == "whole update"}
-        print("| whole update, calls queued | " + " | ".join(
-            f"{t.get(c, math.nan) * 1e3:.2f}" for c in cols) + " |")
-        t = {column(r): r.get("seconds_queued", math.nan) for r in upd
-             if r["part"] == "whole update, state donated"}
-        print("| whole update, state donated, calls queued | " + " | ".join(
-            f"{t.get(c, math.nan) * 1e3:.2f}" for c in cols) + " |")
+        for part in ("whole update", "whole update, state donated"):
+            t = {column(r): r.get("seconds_queued", math.nan) for r in upd if r["part"] == part}
+            print(f"| {part}, calls queued | " + " | ".join(
+                f"{t.get(c, math.nan) * 1e3:.2f}" for c in cols) + " |")
     for r in rows:
         if r["bench"] == "update_errors":
             print("\nfloat32 vs float64: " + ", ".join(f"{k} {v}" for k, v in r.items()
